@@ -1,0 +1,39 @@
+# quadguard: two commands do everything on a fresh machine with Python 3.11.
+#   make run   - virtual environment, install, paper scenario, figures + summary.json
+#   make test  - install the test extras, run the whole test suite
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+OUT    ?= results/paper
+
+.PHONY: run test bench compare clean venv
+
+$(BIN)/python:
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=python3 ...'"; exit 2; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-test: pyproject.toml $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e '.[test,sweep]'
+	touch $@
+
+venv: $(VENV)/.installed
+
+run: $(VENV)/.installed
+	$(BIN)/quadguard run --scenario paper --out $(OUT)
+
+compare: $(VENV)/.installed-test
+	$(BIN)/quadguard compare --scenario paper --out results/compare
+
+test: $(VENV)/.installed-test
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+bench: $(VENV)/.installed-test
+	$(BIN)/python benchmarks/bench.py --out bench.json
+
+clean:
+	rm -rf $(VENV) results .pytest_cache

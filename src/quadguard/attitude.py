@@ -1,0 +1,195 @@
+"""Thrust/attitude extraction and the adaptive attitude loop (Steps 3-4, Appendices C-D).
+
+Every position controller in quadguard produces a thrust vector ``u = F R_d e_z``
+(N). This module turns it into the thrust ``F`` and the desired attitude
+``Theta_d`` (eqs 56-59) and tracks ``Theta_d`` with the adaptive torque law of
+eqs (40)-(43), which needs no knowledge of ``J``.
+
+Two forms of the stabilising function are selectable:
+
+* ``command_filter=None`` - **as printed**: ``z_Theta = Theta - Theta_d``,
+  ``alpha_Theta = -(K_Theta + nu/2) z_Theta`` (60); ``Thetadot_d`` is an unknown
+  bounded term absorbed by ``nu`` and by ``muhat_J``, with Xi of (63).
+* ``command_filter=w`` - **deviation D2** (docs/deviations.md): a critically damped
+  second-order command filter ``Theta_c'' = w^2 (Theta_d - Theta_c) - 2 w Theta_c'``
+  provides ``Theta_c`` and its exact derivatives; ``z_Theta = Theta - Theta_c``,
+  ``alpha_Theta = Theta_c' - (K_Theta + nu/2) z_Theta``, and since
+  ``alpha_Theta'`` is now known, Xi bounds ``|Psi alpha_Theta'|`` directly.
+
+Optionally (deviation D3) ``rhohat_J`` is kept non-negative by projection, which
+the proof of (40)-(43) needs and the sigma-modified law (42) alone does not give.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from quadguard.dynamics import (
+    euler_rate_matrix,
+    euler_rate_matrix_inverse,
+    euler_rate_matrix_inverse_dot,
+)
+from quadguard.scenario import AttitudeGains
+
+Scalar = Float[Array, ""]
+Vec3 = Float[Array, "3"]
+
+
+def robust_gain(x_sq: Scalar, eps_r: Scalar) -> Scalar:
+    """``x^2 / sqrt(x^2 + eps_r^2)`` of Lemma 2.1 (argument given as x^2)."""
+    return x_sq / jnp.sqrt(x_sq + eps_r**2)
+
+
+class ThrustCommand(NamedTuple):
+    F: Scalar  # thrust, N                                  (57)
+    Theta_d: Vec3  # desired attitude [phi_d, theta_d, psi_d]   (58), (59)
+
+
+def extract_attitude(u: Vec3, psi_d: Scalar) -> ThrustCommand:
+    """Eqs (57)-(59): F = |u|, phi_d, theta_d from u = F R_d e_z and a desired yaw.
+
+    They invert eq (56) exactly while ``u_3 > 0`` (thrust pointing "up", against
+    the +z gravity); ``u_3 <= 0`` is outside the arctan of (59) and is reported by
+    the simulation as a diagnostic.
+    """
+    F = jnp.linalg.norm(u)
+    c, s = jnp.cos(psi_d), jnp.sin(psi_d)
+    phi_d = jnp.arcsin(jnp.clip((u[0] * s - u[1] * c) / F, -1.0, 1.0))
+    theta_d = jnp.arctan((u[0] * c + u[1] * s) / u[2])
+    return ThrustCommand(F=F, Theta_d=jnp.stack([phi_d, theta_d, psi_d]))
+
+
+def thrust_direction(Theta: Vec3) -> Vec3:
+    """R(Theta) e_z written out as in eq (56)."""
+    phi, theta, psi = Theta
+    return jnp.array(
+        [
+            jnp.cos(phi) * jnp.sin(theta) * jnp.cos(psi) + jnp.sin(phi) * jnp.sin(psi),
+            jnp.cos(phi) * jnp.sin(theta) * jnp.sin(psi) - jnp.sin(phi) * jnp.cos(psi),
+            jnp.cos(phi) * jnp.cos(theta),
+        ]
+    )
+
+
+class AttitudeState(eqx.Module):
+    """Adaptive estimates of the attitude loop and the command-filter state.
+
+    With ``command_filter=None`` the filter state is carried but frozen.
+    """
+
+    rho_J_hat: Scalar  # estimate of rho_J = 1 / J_lower            (42)
+    mu_J_hat: Scalar  # estimate of mu_J of (63)                    (43)
+    Theta_c: Vec3  # filtered attitude command
+    Theta_c_dot: Vec3  # its derivative
+
+
+class AttitudeSignals(NamedTuple):
+    tau: Vec3
+    z_Theta: Vec3
+    z_omega: Vec3
+    Xi: Scalar
+    Theta_ref: Vec3  # what the loop tracks: Theta_d (printed) or Theta_c (filtered)
+
+
+def _spectral_norm(A: Float[Array, "3 3"]) -> Scalar:
+    return jnp.sqrt(jnp.max(jnp.linalg.eigvalsh(A.T @ A)))
+
+
+class AttitudeLoop(eqx.Module):
+    """The adaptive attitude controller of eqs (40)-(43), (60), (63).
+
+    Attributes:
+        command_filter: natural frequency ``w`` (rad/s) of the command filter on
+            ``Theta_d`` (deviation D2), or ``None`` for the law as printed.
+        rho_projection: keep ``rhohat_J >= 0`` by projection (deviation D3).
+    """
+
+    command_filter: float | None = eqx.field(static=True, default=20.0)
+    rho_projection: bool = eqx.field(static=True, default=True)
+
+    def init(self, Theta_d0: Vec3, rho_J_hat0: Scalar, mu_J_hat0: Scalar) -> AttitudeState:
+        return AttitudeState(
+            rho_J_hat=jnp.asarray(rho_J_hat0, dtype=jnp.float64),
+            mu_J_hat=jnp.asarray(mu_J_hat0, dtype=jnp.float64),
+            Theta_c=jnp.asarray(Theta_d0, dtype=jnp.float64),
+            Theta_c_dot=jnp.zeros(3),
+        )
+
+    def __call__(
+        self,
+        Theta: Vec3,
+        omega: Vec3,
+        Theta_d: Vec3,
+        state: AttitudeState,
+        gains: AttitudeGains,
+        eps_r: Scalar,
+    ) -> tuple[AttitudeSignals, AttitudeState]:
+        """Torque tau and the time derivative of the loop's state."""
+        T = euler_rate_matrix(Theta)
+        Psi = euler_rate_matrix_inverse(Theta)
+        Thetadot = T @ omega
+        Psidot = euler_rate_matrix_inverse_dot(Theta, Thetadot)
+        k = gains.K_Theta + 0.5 * gains.nu
+
+        if self.command_filter is None:
+            # (60) with Thetadot_d treated as an unknown bounded term.
+            Theta_ref = Theta_d
+            z_Theta = Theta - Theta_d
+            alpha = -k * z_Theta
+            # Xi of (63)
+            Xi = _spectral_norm(Psi) * (
+                jnp.linalg.norm(Psidot @ alpha)
+                + jnp.linalg.norm(k * Psi @ Thetadot)
+                + jnp.linalg.norm(Psi @ Thetadot) * jnp.linalg.norm(Psi @ alpha)
+                + k * _spectral_norm(Psi)
+                + 1.0
+            )
+            Theta_c_dot = jnp.zeros(3)
+            Theta_c_ddot = jnp.zeros(3)
+        else:
+            w = self.command_filter
+            Theta_ref = state.Theta_c
+            Theta_c_dot = state.Theta_c_dot
+            Theta_c_ddot = w**2 * (Theta_d - state.Theta_c) - 2.0 * w * Theta_c_dot
+            z_Theta = Theta - state.Theta_c
+            alpha = Theta_c_dot - k * z_Theta
+            alpha_dot = Theta_c_ddot - k * (Thetadot - Theta_c_dot)
+            # Xi with the now-known alpha_Theta' in place of the Thetadot_d bound.
+            Xi = _spectral_norm(Psi) * (
+                jnp.linalg.norm(Psidot @ alpha)
+                + jnp.linalg.norm(Psi @ alpha_dot)
+                + jnp.linalg.norm(Psi @ Thetadot) * jnp.linalg.norm(Psi @ alpha)
+                + 1.0
+            )
+
+        z_omega = Thetadot - alpha
+        eps2 = eps_r**2
+        zXi_sq = (z_omega @ z_omega) * Xi**2
+        # (41)
+        tau_bar = (
+            gains.K_omega * T.T @ z_omega
+            + T.T @ z_Theta
+            + state.mu_J_hat * (T.T @ z_omega) * Xi**2 / jnp.sqrt(zXi_sq + eps2)
+        )
+        # (40)
+        Psi_z = Psi @ z_omega
+        scale_sq = (tau_bar @ tau_bar) * state.rho_J_hat**2
+        tau = -Psi_z * scale_sq / jnp.sqrt((Psi_z @ Psi_z) * scale_sq + eps2)
+        # (42), (43)
+        rho_dot = gains.n_rho_J * (Psi_z @ tau_bar) - gains.sigma_rho_J * state.rho_J_hat
+        if self.rho_projection:
+            rho_dot = jnp.where((state.rho_J_hat <= 0.0) & (rho_dot < 0.0), 0.0, rho_dot)
+        mu_dot = gains.n_mu_J * robust_gain(zXi_sq, eps_r) - gains.sigma_mu_J * state.mu_J_hat
+
+        state_dot = AttitudeState(
+            rho_J_hat=rho_dot,
+            mu_J_hat=mu_dot,
+            Theta_c=Theta_c_dot,
+            Theta_c_dot=Theta_c_ddot,
+        )
+        signals = AttitudeSignals(tau=tau, z_Theta=z_Theta, z_omega=z_omega, Xi=Xi, Theta_ref=Theta_ref)
+        return signals, state_dot

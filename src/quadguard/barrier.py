@@ -1,0 +1,105 @@
+"""The composite barrier function of Section IV (eqs 14-16).
+
+With ``d_a = |p - p_a|``, ``p_d = p_d(s, d_a)``, ``d_e = |p - p_d|``,
+``d_e2 = d_e - 2 eps`` and ``Omega_H2 = Omega_H(s, d_a) - 2 eps``::
+
+    eta_e = Omega_H2 d_e2 / ((Omega_H2 - d_e2)(eps + d_e2))                 (14)
+    eta_a = 1 / (d_a - Omega_a(s))
+    V_p   = 1/2 eta_e^2 + 1/2 eta_a^2                                      (15)
+
+``V_p`` depends on time only through ``(s, p, p_a)``, so eq (16)
+``V_p' = g_s sdot + G_2^T pdot - G_1^T pdot_a`` holds with::
+
+    g_s = dV_p/ds,   G_2 = grad_p V_p,   G_1 = -grad_{p_a} V_p.
+
+Those are computed here by ``jax.grad``: the printed (16) has two typos (``d eta_e``
+for ``d eta_a`` in ``g_s`` and in ``G_1``, see docs/deviations.md) that the gradient
+reading makes moot, and a user-defined path or constraint needs no hand derivation.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from quadguard.scenario import Mission
+
+Scalar = Float[Array, ""]
+Vec3 = Float[Array, "3"]
+
+
+class Geometry(NamedTuple):
+    """Distances and constraint values at one instant."""
+
+    d_a: Scalar  # attacker distance |p - p_a|             (7)
+    p_d: Vec3  # desired position p_d(s, d_a)
+    d_e: Scalar  # tracking distance |p - p_d|              (9)
+    Omega_a: Scalar  # safety bound Omega_a(s)                   (8)
+    Omega_H: Scalar  # performance bound Omega_H(s, d_a)         (10)
+
+
+def geometry(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Geometry:
+    d_a = jnp.linalg.norm(p - p_a)
+    p_d = mission.p_d(s, d_a)
+    return Geometry(
+        d_a=d_a,
+        p_d=p_d,
+        d_e=jnp.linalg.norm(p - p_d),
+        Omega_a=mission.Omega_a(s),
+        Omega_H=mission.Omega_H(s, d_a),
+    )
+
+
+def eta_e(d_e: Scalar, Omega_H: Scalar, eps: Scalar) -> Scalar:
+    """Transformed tracking error of eq (14); zero at d_e = 2 eps, infinite at
+    d_e = eps and d_e = Omega_H."""
+    d_e2 = d_e - 2.0 * eps
+    Omega_H2 = Omega_H - 2.0 * eps
+    return Omega_H2 * d_e2 / ((Omega_H2 - d_e2) * (eps + d_e2))
+
+
+def eta_a(d_a: Scalar, Omega_a: Scalar) -> Scalar:
+    """Transformed safety distance of eq (14); infinite at d_a = Omega_a."""
+    return 1.0 / (d_a - Omega_a)
+
+
+def composite_barrier(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Scalar:
+    """V_p(s, p, p_a) of eq (15)."""
+    geo = geometry(mission, s, p, p_a)
+    return 0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2 + 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2
+
+
+class BarrierGradients(NamedTuple):
+    """The partial derivatives of eq (16), plus the value."""
+
+    V_p: Scalar
+    g_s: Scalar  # dV_p/ds
+    G_2: Vec3  # grad_p V_p
+    G_1: Vec3  # -grad_{p_a} V_p
+
+
+def barrier_gradients(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> BarrierGradients:
+    """(V_p, g_s, G_2, G_1) by reverse-mode differentiation of :func:`composite_barrier`."""
+    V_p, (g_s, G_2, minus_G_1) = jax.value_and_grad(composite_barrier, argnums=(1, 2, 3))(
+        mission, s, p, p_a
+    )
+    return BarrierGradients(V_p=V_p, g_s=g_s, G_2=G_2, G_1=-minus_G_1)
+
+
+def margins(geo: Geometry, eps: Scalar) -> dict[str, Scalar]:
+    """Signed constraint margins; all positive inside the admissible set.
+
+    * ``safety``: d_a - Omega_a(s)                         (eq 8)
+    * ``upper``:  Omega_H(s, d_a) - d_e                    (eq 10)
+    * ``lower``:  d_e - eps                                (eq 11)
+    * ``bound``:  Omega_H(s, d_a) - 2 eps, the barrier's own domain (Omega_H2 > 0)
+    """
+    return {
+        "safety": geo.d_a - geo.Omega_a,
+        "upper": geo.Omega_H - geo.d_e,
+        "lower": geo.d_e - eps,
+        "bound": geo.Omega_H - 2.0 * eps,
+    }

@@ -1,0 +1,67 @@
+"""The controller interface shared by every position controller.
+
+A controller is an ``eqx.Module`` with a continuous-time internal state (adaptive
+estimates, path parameter, filters) that is integrated together with the plant. It
+sees only a :class:`~quadguard.scenario.Knowledge` - the mission, its design
+constants, ``m`` and ``g`` - and the measured plant state and attacker position; it
+never sees the attacker law, ``J`` or the disturbances.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, NamedTuple
+
+import equinox as eqx
+from jaxtyping import Array, Float, PyTree
+
+from quadguard.dynamics import PlantState
+from quadguard.scenario import Knowledge, Scenario
+
+Scalar = Float[Array, ""]
+Vec3 = Float[Array, "3"]
+
+
+class ControlOutput(NamedTuple):
+    """What a controller returns at one instant.
+
+    Attributes:
+        F: thrust, N.
+        tau: body torques, N m.
+        u: the thrust vector F R_d e_z the position loop asked for, N.
+        Theta_d: desired attitude [phi_d, theta_d, psi_d], rad.
+        s, sdot: path parameter and its rate.
+        v_d: desired path speed v_d(s, d_a).
+        state_dot: time derivative of the controller state.
+        signals: controller-specific diagnostics (name -> scalar or array).
+    """
+
+    F: Scalar
+    tau: Vec3
+    u: Vec3
+    Theta_d: Vec3
+    s: Scalar
+    sdot: Scalar
+    v_d: Scalar
+    state_dot: PyTree
+    signals: dict[str, Any]
+
+
+class AbstractController(eqx.Module):
+    """Base class: ``init`` gives the state at t = 0, ``__call__`` the control law."""
+
+    #: short identifier used on the command line and in reports
+    name: eqx.AbstractClassVar[str]
+    #: True when the law is undefined past a constraint violation (the barrier
+    #: controller); the simulation then stops at the first violation.
+    terminates_on_violation: eqx.AbstractClassVar[bool]
+
+    @abc.abstractmethod
+    def init(self, scenario: Scenario) -> PyTree:
+        """Controller state at t = 0 (uses only what the controller may know)."""
+
+    @abc.abstractmethod
+    def __call__(
+        self, t: Scalar, plant: PlantState, p_a: Vec3, state: PyTree, knowledge: Knowledge
+    ) -> ControlOutput:
+        """The control law at time t."""

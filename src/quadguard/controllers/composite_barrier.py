@@ -1,0 +1,294 @@
+"""The composite-barrier controller M_1 of Jin & Hu (Sections IV-V, Appendices A-D).
+
+Position loop (Steps 1-2)::
+
+    alpha_v = G_2 N / (G_2^T G_2)                                                (18)
+    N       = -K_e eta_e^2 - K_a eta_a^2 - g_s v_d + G_1^T What^T B_a
+              - deltahat |G_1|^2 / sqrt(|G_1|^2 + eps_r^2)
+    z_v     = pdot - alpha_v,   z_s = sdot - v_d
+    u / m   = K_v z_v + G_2 + g e_z - h_s v_d - H_p pdot
+              - (d alpha_v/d What) What' - (d alpha_v/d deltahat) deltahat'
+              + H_a What^T B_a + deltahat H_a H_a^T z_v / sqrt(|H_a^T z_v|^2 + eps_r^2)
+              + muhat_m z_v / sqrt(|z_v|^2 + eps_r^2)                           (24)
+
+with ``h_s = d alpha_v/ds``, ``H_p = d alpha_v/dp`` and ``H_a = -d alpha_v/dp_a``
+(Appendix B), the path-parameter timing law (27) and the adaptive laws (29)-(31)::
+
+    s''      = -K_s z_s + v_d,s sdot + v_d,da e_a^T pdot - g_s + z_v^T h_s
+               - v_d,da e_a^T What^T B_a - deltahat z_s v_d,da^2 / sqrt(z_s^2 v_d,da^2 + eps_r^2)
+    deltahat' = n_da (r(|G_1|) + r(|H_a^T z_v|) + r(|z_s v_d,da|)) - sigma_da deltahat
+    What'     = -n_wa B_a c^T - sigma_wa What,   c = G_1 - H_a^T z_v - z_s v_d,da e_a
+    muhat_m'  = n_mu r(|z_v|) - sigma_mu muhat_m,          r(x) = x^2 / sqrt(x^2 + eps_r^2)
+
+then the attitude extraction and adaptive attitude loop of :mod:`quadguard.attitude`.
+
+Every partial derivative is automatic: ``g_s, G_2, -G_1`` are ``jax.grad`` of V_p;
+``h_s, H_p, -H_a`` are ``jax.jacfwd`` of ``alpha_v``; the estimate terms
+``(d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat'`` are one ``jax.jvp``
+of ``alpha_v`` along ``(What', deltahat')`` - the exact contraction, without
+materialising the 3 x n x 3 Jacobian.
+
+Variants (docs/deviations.md argues each):
+
+* ``CompositeBarrier.printed()`` - the consistent reading of the printed law.
+* ``CompositeBarrier()`` (default) - D1: regularised stabilising function with path
+  feed-forward, ``alpha_v = a0 + G_2 (N - G_2^T a0) / (G_2^T G_2 + lambda^2)``,
+  ``a0 = (dp_d/ds) v_d``; D2: command filter on Theta_d; D3: projection of rhohat_J.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from quadguard.attitude import AttitudeLoop, AttitudeState, extract_attitude, robust_gain
+from quadguard.barrier import barrier_gradients, eta_a, eta_e, geometry
+from quadguard.controllers.base import AbstractController, ControlOutput
+from quadguard.dynamics import E_Z, PlantState
+from quadguard.scenario import Knowledge, Scenario, initial_path_speed
+
+Scalar = Float[Array, ""]
+Vec3 = Float[Array, "3"]
+
+
+class CompositeBarrierState(eqx.Module):
+    """Controller state: path parameter, position-loop estimates, attitude loop."""
+
+    s: Scalar
+    sdot: Scalar
+    W_hat: Float[Array, "n 3"]  # RBF weights What (n x 3)            (30)
+    delta_hat: Scalar  # bound of the RBF approximation error     (29)
+    mu_m_hat: Scalar  # bound of the attitude-lag/N_1 term       (31)
+    attitude: AttitudeState
+
+
+class StabilisingFunction(NamedTuple):
+    alpha_v: Vec3
+    eta_e: Scalar
+    eta_a: Scalar
+    V_p: Scalar
+    g_s: Scalar
+    G_1: Vec3
+    G_2: Vec3
+    N: Scalar  # the bracket of (18): the decrease of V_p demanded
+
+
+class CompositeBarrier(AbstractController):
+    """The composite-barrier controller M_1.
+
+    Attributes:
+        regularisation: ``lambda`` of deviation D1; ``0`` with ``feedforward=False``
+            is the minimum-norm inverse of (18) as printed.
+        feedforward: add the path feed-forward ``a0 = (dp_d/ds) v_d`` (D1).
+        attitude: the attitude loop (command filter D2, projection D3).
+    """
+
+    regularisation: float = eqx.field(static=True, default=1.0)
+    feedforward: bool = eqx.field(static=True, default=True)
+    attitude: AttitudeLoop = AttitudeLoop()
+
+    name: ClassVar[str] = "composite_barrier"
+    terminates_on_violation: ClassVar[bool] = True
+
+    @classmethod
+    def printed(cls) -> CompositeBarrier:
+        """The law as printed (read consistently): eqs (18), (24), (27), (29)-(31), (40)-(43), (60), (63)."""
+        return cls(
+            regularisation=0.0,
+            feedforward=False,
+            attitude=AttitudeLoop(command_filter=None, rho_projection=False),
+        )
+
+    @property
+    def variant(self) -> str:
+        printed = CompositeBarrier.printed()
+        if (self.regularisation, self.feedforward, self.attitude) == (
+            printed.regularisation,
+            printed.feedforward,
+            printed.attitude,
+        ):
+            return "printed"
+        if (self.regularisation, self.feedforward, self.attitude) == (1.0, True, AttitudeLoop()):
+            return "default"
+        return "custom"
+
+    # --- Step 1 -------------------------------------------------------------------
+
+    def stabilising_function(
+        self,
+        knowledge: Knowledge,
+        s: Scalar,
+        p: Vec3,
+        p_a: Vec3,
+        W_hat: Float[Array, "n 3"],
+        delta_hat: Scalar,
+    ) -> StabilisingFunction:
+        """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1."""
+        mission, design = knowledge.mission, knowledge.design
+        gains, eps_r = design.position, design.eps_r
+        geo = geometry(mission, s, p, p_a)
+        bg = barrier_gradients(mission, s, p, p_a)
+        e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
+        e_a = eta_a(geo.d_a, geo.Omega_a)
+        v_d = mission.v_d(s, geo.d_a)
+        B_a = design.rbf.basis(p - p_a)
+        N = (
+            -gains.K_e * e_e**2
+            - gains.K_a * e_a**2
+            - bg.g_s * v_d
+            + bg.G_1 @ (W_hat.T @ B_a)
+            - delta_hat * robust_gain(bg.G_1 @ bg.G_1, eps_r)
+        )
+        G2_sq = bg.G_2 @ bg.G_2
+        if self.feedforward:
+            a0 = jax.jacfwd(mission.p_d, argnums=0)(s, geo.d_a) * v_d
+        else:
+            a0 = jnp.zeros(3)
+        alpha_v = a0 + bg.G_2 * (N - bg.G_2 @ a0) / (G2_sq + self.regularisation**2)
+        return StabilisingFunction(
+            alpha_v=alpha_v, eta_e=e_e, eta_a=e_a, V_p=bg.V_p, g_s=bg.g_s, G_1=bg.G_1, G_2=bg.G_2, N=N
+        )
+
+    # --- interface ----------------------------------------------------------------
+
+    def init(self, scenario: Scenario) -> CompositeBarrierState:
+        ic = scenario.initial
+        n = scenario.design.rbf.n
+        W0 = jnp.zeros((n, 3)) if ic.W_hat0 is None else jnp.asarray(ic.W_hat0, dtype=jnp.float64)
+        state = CompositeBarrierState(
+            s=ic.s0,
+            sdot=initial_path_speed(scenario),
+            W_hat=W0,
+            delta_hat=ic.delta_hat0,
+            mu_m_hat=ic.mu_m_hat0,
+            attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
+        )
+        # Start the command filter on the first desired attitude (u(0) does not
+        # depend on the filter state).
+        plant0 = PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
+        out = self(jnp.asarray(0.0), plant0, scenario.attacker.p_a0, state, scenario.knowledge)
+        return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)
+
+    def __call__(
+        self,
+        t: Scalar,
+        plant: PlantState,
+        p_a: Vec3,
+        state: CompositeBarrierState,
+        knowledge: Knowledge,
+    ) -> ControlOutput:
+        mission, design = knowledge.mission, knowledge.design
+        gains, eps_r, m, g = design.position, design.eps_r, knowledge.m, knowledge.g
+        p, v = plant.p, plant.v
+        s, sdot, W_hat, delta_hat = state.s, state.sdot, state.W_hat, state.delta_hat
+
+        def alpha_fn(s_, p_, pa_, W_, dh_):
+            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_)
+            return sf.alpha_v, sf
+
+        # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v.
+        (h_s, H_p, dalpha_dpa), sf = jax.jacfwd(alpha_fn, argnums=(0, 1, 2), has_aux=True)(
+            s, p, p_a, W_hat, delta_hat
+        )
+        H_a = -dalpha_dpa
+        alpha_v = sf.alpha_v
+
+        E_a = p - p_a
+        d_a = jnp.linalg.norm(E_a)
+        e_a = E_a / d_a
+        v_d, (dvd_ds, dvd_dda) = jax.value_and_grad(mission.v_d, argnums=(0, 1))(s, d_a)
+        B_a = design.rbf.basis(E_a)
+        va_hat = W_hat.T @ B_a  # the network's estimate of the attacker velocity
+
+        z_v = v - alpha_v
+        z_s = sdot - v_d
+        Ha_T_zv = H_a.T @ z_v
+
+        # Adaptive laws (29)-(31)
+        delta_dot = (
+            gains.n_delta_a
+            * (
+                robust_gain(sf.G_1 @ sf.G_1, eps_r)
+                + robust_gain(Ha_T_zv @ Ha_T_zv, eps_r)
+                + robust_gain((z_s * dvd_dda) ** 2, eps_r)
+            )
+            - gains.sigma_delta_a * delta_hat
+        )
+        c = sf.G_1 - Ha_T_zv - z_s * dvd_dda * e_a
+        W_dot = -gains.n_wa * jnp.outer(B_a, c) - gains.sigma_wa * W_hat
+        mu_m_dot = gains.n_mu_m * robust_gain(z_v @ z_v, eps_r) - gains.sigma_mu_m * state.mu_m_hat
+
+        # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat', exactly.
+        _, dalpha_estimates = jax.jvp(
+            lambda W_, dh_: alpha_fn(s, p, p_a, W_, dh_)[0], (W_hat, delta_hat), (W_dot, delta_dot)
+        )
+
+        # Control law (24)
+        u_bar = (
+            gains.K_v * z_v
+            + sf.G_2
+            + g * E_Z
+            - h_s * v_d
+            - H_p @ v
+            - dalpha_estimates
+            + H_a @ va_hat
+            + delta_hat * (H_a @ Ha_T_zv) / jnp.sqrt(Ha_T_zv @ Ha_T_zv + eps_r**2)
+            + state.mu_m_hat * z_v / jnp.sqrt(z_v @ z_v + eps_r**2)
+        )
+        u = m * u_bar
+
+        # Timing law (27)
+        sddot = (
+            -gains.K_s * z_s
+            + dvd_ds * sdot
+            + dvd_dda * (e_a @ v)
+            - sf.g_s
+            + z_v @ h_s
+            - dvd_dda * (e_a @ va_hat)
+            - delta_hat * z_s * dvd_dda**2 / jnp.sqrt((z_s * dvd_dda) ** 2 + eps_r**2)
+        )
+
+        # Steps 3-4: attitude extraction and attitude loop
+        cmd = extract_attitude(u, mission.psi_d(t))
+        att, att_dot = self.attitude(
+            plant.Theta, plant.omega, cmd.Theta_d, state.attitude, design.attitude, eps_r
+        )
+
+        state_dot = CompositeBarrierState(
+            s=sdot, sdot=sddot, W_hat=W_dot, delta_hat=delta_dot, mu_m_hat=mu_m_dot, attitude=att_dot
+        )
+        signals = {
+            "eta_e": sf.eta_e,
+            "eta_a": sf.eta_a,
+            "V_p": sf.V_p,
+            "g_s": sf.g_s,
+            "G_1_norm": jnp.linalg.norm(sf.G_1),
+            "G_2_norm": jnp.linalg.norm(sf.G_2),
+            "H_p_norm": jnp.linalg.norm(H_p),
+            "alpha_v_norm": jnp.linalg.norm(alpha_v),
+            "z_v_norm": jnp.linalg.norm(z_v),
+            "z_s": z_s,
+            "u3": u[2],
+            "delta_hat": delta_hat,
+            "mu_m_hat": state.mu_m_hat,
+            "rho_J_hat": state.attitude.rho_J_hat,
+            "mu_J_hat": state.attitude.mu_J_hat,
+            "va_hat": va_hat,
+            "z_Theta": att.z_Theta,
+            "Theta_ref": att.Theta_ref,
+        }
+        return ControlOutput(
+            F=cmd.F,
+            tau=att.tau,
+            u=u,
+            Theta_d=cmd.Theta_d,
+            s=s,
+            sdot=sdot,
+            v_d=v_d,
+            state_dot=state_dot,
+            signals=signals,
+        )

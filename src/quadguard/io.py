@@ -1,0 +1,84 @@
+"""Writing a run to disk: ``summary.json`` and ``trajectory.csv``."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from quadguard.simulate import SimulationResult
+
+#: trajectory.csv columns: (column name, signal, component or None)
+CSV_COLUMNS: tuple[tuple[str, str, int | None], ...] = (
+    ("t", "t", None),
+    ("x", "p", 0), ("y", "p", 1), ("z", "p", 2),
+    ("vx", "v", 0), ("vy", "v", 1), ("vz", "v", 2),
+    ("phi", "Theta", 0), ("theta", "Theta", 1), ("psi", "Theta", 2),
+    ("phi_d", "Theta_d", 0), ("theta_d", "Theta_d", 1), ("psi_d", "Theta_d", 2),
+    ("x_d", "p_d", 0), ("y_d", "p_d", 1), ("z_d", "p_d", 2),
+    ("x_a", "p_a", 0), ("y_a", "p_a", 1), ("z_a", "p_a", 2),
+    ("s", "s", None), ("sdot", "sdot", None), ("v_d", "v_d", None),
+    ("d_a", "d_a", None), ("Omega_a", "Omega_a", None),
+    ("d_e", "d_e", None), ("Omega_H", "Omega_H", None), ("eps", "eps", None),
+    ("F", "F", None), ("tau_phi", "tau", 0), ("tau_theta", "tau", 1), ("tau_psi", "tau", 2),
+    ("u_x", "u", 0), ("u_y", "u", 1), ("u_z", "u", 2),
+)
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe: non-finite floats become null, numpy scalars become Python."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        x = float(obj)
+        return x if math.isfinite(x) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    return obj
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, data: dict) -> None:
+    atomic_write_text(path, json.dumps(_clean(data), indent=2, allow_nan=False) + "\n")
+
+
+def trajectory_table(result: SimulationResult) -> tuple[list[str], np.ndarray]:
+    """Header and rows of trajectory.csv."""
+    cols, names = [], []
+    for name, key, comp in CSV_COLUMNS:
+        arr = result.t if key == "t" else result.signals[key]
+        cols.append(arr if comp is None else arr[:, comp])
+        names.append(name)
+    return names, np.stack(cols, axis=1)
+
+
+def write_trajectory_csv(path: Path, result: SimulationResult) -> None:
+    names, rows = trajectory_table(result)
+    lines = [",".join(names)]
+    lines += [",".join(f"{x:.10g}" for x in row) for row in rows]
+    atomic_write_text(path, "\n".join(lines) + "\n")

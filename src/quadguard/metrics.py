@@ -1,0 +1,114 @@
+"""Summary metrics of a run (``summary.json``) and constraint-violation intervals."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from quadguard.simulate import MARGIN_NAMES, MARGIN_TEXT, SimulationResult
+
+
+def violation_intervals(t: np.ndarray, margin: np.ndarray) -> list[dict[str, float]]:
+    """Maximal intervals of the saved grid where ``margin < 0``, with their depth
+    (the most negative margin) and duration (between the first and last saved
+    violating samples, plus one sample spacing)."""
+    bad = margin < 0
+    out = []
+    if not bad.any():
+        return out
+    idx = np.flatnonzero(np.diff(np.concatenate([[0], bad.astype(int), [0]])))
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    for start, stop in zip(idx[::2], idx[1::2]):
+        seg = slice(start, stop)
+        out.append(
+            {
+                "t_start": float(t[start]),
+                "t_end": float(t[stop - 1]),
+                "duration_s": float(t[stop - 1] - t[start] + dt),
+                "depth": float(margin[seg].min()),
+            }
+        )
+    return out
+
+
+def _finite_all(signals: dict[str, np.ndarray]) -> bool:
+    return all(np.all(np.isfinite(v)) for v in signals.values())
+
+
+def _f(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summary(result: SimulationResult) -> dict[str, Any]:
+    """The summary of ``quadguard run`` (see README, "Outputs")."""
+    S, t = result.signals, result.t
+    sc = result.scenario
+    half = t >= 0.5 * t[-1]
+    att_err = np.abs(S["Theta"] - S["Theta_d"])
+    ctrl = result.controller
+    out: dict[str, Any] = {
+        "scenario": sc.name,
+        "controller": ctrl.name,
+        "variant": getattr(ctrl, "variant", "default"),
+        "status": result.status,
+        "message": result.message,
+        "duration_s": float(t[-1]),
+        "requested_duration_s": float(sc.duration),
+        "finite": _finite_all(S),
+        "min_safety_margin": _f(S["margin_safety"].min()),
+        "min_upper_margin": _f(S["margin_upper"].min()),
+        "min_lower_margin": _f(S["margin_lower"].min()),
+        "min_d_a": _f(S["d_a"].min()),
+        "t_min_d_a": float(t[np.argmin(S["d_a"])]),
+        "final_tracking_error": _f(S["d_e"][-1]),
+        "final_speed_error": _f(abs(S["sdot"][-1] - S["v_d"][-1])),
+        "final_thrust": _f(S["F"][-1]),
+        "hover_thrust": float(sc.plant.m * sc.plant.g),
+        "peak_thrust": _f(S["F"].max()),
+        "peak_torque": _f(np.abs(S["tau"]).max()),
+        "max_attitude_error_last_half": _f(att_err[half].max()),
+        "max_attitude_error_last_half_per_axis": [_f(x) for x in att_err[half].max(axis=0)],
+        "path_progress": _f(S["s"][-1]),
+        "violation": None,
+        "violation_intervals": {
+            k: violation_intervals(t, S[f"margin_{k}"]) for k in MARGIN_NAMES
+        },
+        "wall_time_s": result.wall_time_s,
+        "compile_time_s": result.compile_time_s,
+        "solver": {
+            "name": sc.solver.solver,
+            "rtol": sc.solver.rtol,
+            "atol": sc.solver.atol,
+            "dtmin": sc.solver.dtmin,
+            "max_steps": sc.solver.max_steps,
+            "num_steps": result.num_steps,
+            "num_accepted_steps": result.num_accepted_steps,
+            "num_rejected_steps": result.num_rejected_steps,
+        },
+    }
+    if "ctrl_u3" in S:
+        out["min_u3"] = _f(S["ctrl_u3"].min())
+    if result.violation is not None:
+        out["violation"] = {
+            "constraint": result.violation.constraint,
+            "description": result.violation.description,
+            "t": result.violation.t,
+        }
+    if "obstacle_clearance" in S:
+        out["min_obstacle_clearance"] = [_f(x) for x in S["obstacle_clearance"].min(axis=0)]
+    return out
+
+
+def control_effort(result: SimulationResult) -> dict[str, float]:
+    """Integrals of |u|^2 (N^2 s) and |tau|^2 (N^2 m^2 s) over the run (trapezoid)."""
+    t, S = result.t, result.signals
+    return {
+        "effort_u": float(np.trapezoid(np.sum(S["u"] ** 2, axis=-1), t)),
+        "effort_tau": float(np.trapezoid(np.sum(S["tau"] ** 2, axis=-1), t)),
+    }
+
+
+__all__ = ["MARGIN_TEXT", "control_effort", "summary", "violation_intervals"]

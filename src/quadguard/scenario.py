@@ -1,0 +1,328 @@
+"""A scenario: everything Section VI of the paper fixes, as one immutable pytree.
+
+A :class:`Scenario` is an ``eqx.Module`` (a frozen dataclass that is also a JAX
+pytree). Its array fields are leaves, so ``jax.vmap`` over a batch of scenarios is a
+batch of closed loops; its callables (the path, the constraint functions, the
+attacker law, the disturbances) are either plain JAX functions or ``eqx.Module``s
+whose coefficients are leaves too.
+
+The split into parts follows what each party of the paper knows:
+
+* :class:`Mission` - the task the user specifies and the controller knows:
+  ``p_d(s, d_a)``, ``v_d(s, d_a)``, ``Omega_a(s)``, ``Omega_H(s, d_a)``, ``eps`` and
+  ``psi_d(t)``.
+* :class:`Plant` - the true vehicle: ``m`` (measured, Assumption 2.5), ``J``
+  (unknown to the controller), ``g`` and the disturbances ``N_1(t)``, ``N_2(t)``
+  (unknown).
+* :class:`Attacker` - the true attacker law ``v_a(Z_a)`` (unknown) and its start.
+* :class:`Design` - the controller's gains, adaptation rates and RBF network.
+* :class:`InitialConditions`, :class:`SolverSettings`, the horizon and obstacles.
+
+Controllers see a :class:`Knowledge` (mission, design, m, g) and nothing else, so
+that a controller *cannot* use the attacker law, ``J`` or the disturbances.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from quadguard.rbf import RBFNetwork
+
+Scalar = Float[Array, ""]
+Vec3 = Float[Array, "3"]
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class Mission(eqx.Module):
+    """The path-following task with its environment-aware dynamic constraints.
+
+    Attributes:
+        p_d: desired path ``p_d(s, d_a) -> R^3`` (Section II-B).
+        v_d: desired path speed ``v_d(s, d_a) -> R``.
+        Omega_a: safety bound, ``d_a > Omega_a(s)`` (eq 8).
+        Omega_H: performance bound, ``eps < d_e < Omega_H(s, d_a)`` (eq 11).
+        psi_d: desired yaw ``psi_d(t)`` (Assumption 2.2).
+        eps: the lower bound ``varepsilon`` of eq (11), m.
+    """
+
+    p_d: Callable[[Scalar, Scalar], Vec3]
+    v_d: Callable[[Scalar, Scalar], Scalar]
+    Omega_a: Callable[[Scalar], Scalar]
+    Omega_H: Callable[[Scalar, Scalar], Scalar]
+    psi_d: Callable[[Scalar], Scalar]
+    eps: Scalar = eqx.field(converter=_f64)
+
+
+class Plant(eqx.Module):
+    """The true quadrotor (eqs 1-3)."""
+
+    m: Scalar = eqx.field(converter=_f64)  # mass, kg (measured)
+    J: Float[Array, "3 3"] = eqx.field(converter=_f64)  # inertia, kg m^2 (unknown)
+    g: Scalar = eqx.field(converter=_f64)  # gravity, m/s^2
+    N1: Callable[[Scalar], Vec3]  # force disturbance N_1(t), N (unknown)
+    N2: Callable[[Scalar], Vec3]  # torque disturbance N_2(t), N m (unknown)
+
+
+class Attacker(eqx.Module):
+    """The attacker: ``p_a' = law(Z_a)``, ``Z_a = p - p_a``, from ``p_a0``."""
+
+    law: Callable[[Vec3], Vec3]
+    p_a0: Vec3 = eqx.field(converter=_f64)
+
+
+class PositionGains(eqx.Module):
+    """Gains and adaptation rates of the position loop (eqs 18, 24, 27, 29-31)."""
+
+    K_e: Scalar = eqx.field(converter=_f64)
+    K_a: Scalar = eqx.field(converter=_f64)
+    K_v: Scalar = eqx.field(converter=_f64)
+    K_s: Scalar = eqx.field(converter=_f64)
+    n_delta_a: Scalar = eqx.field(converter=_f64)
+    sigma_delta_a: Scalar = eqx.field(converter=_f64)
+    n_wa: Scalar = eqx.field(converter=_f64)
+    sigma_wa: Scalar = eqx.field(converter=_f64)
+    n_mu_m: Scalar = eqx.field(converter=_f64)
+    sigma_mu_m: Scalar = eqx.field(converter=_f64)
+
+
+class AttitudeGains(eqx.Module):
+    """Gains and adaptation rates of the attitude loop (eqs 40-43, 60)."""
+
+    K_Theta: Scalar = eqx.field(converter=_f64)
+    nu: Scalar = eqx.field(converter=_f64)
+    K_omega: Scalar = eqx.field(converter=_f64)
+    n_rho_J: Scalar = eqx.field(converter=_f64)
+    sigma_rho_J: Scalar = eqx.field(converter=_f64)
+    n_mu_J: Scalar = eqx.field(converter=_f64)
+    sigma_mu_J: Scalar = eqx.field(converter=_f64)
+
+
+class Design(eqx.Module):
+    """Controller design constants.
+
+    Attributes:
+        position: position-loop gains.
+        attitude: attitude-loop gains.
+        eps_r: the small ``epsilon`` of Lemma 2.1 used in every robust term (0.1 in
+            the paper). Distinct from the constraint bound ``Mission.eps``.
+        rbf: the RBF network estimating ``v_a``.
+    """
+
+    position: PositionGains
+    attitude: AttitudeGains
+    eps_r: Scalar = eqx.field(converter=_f64)
+    rbf: RBFNetwork
+
+
+class InitialConditions(eqx.Module):
+    """Initial plant state and initial adaptive estimates.
+
+    ``sdot0 = None`` means ``sdot(0) = v_d(s(0), d_a(0))`` (no initial speed error).
+    """
+
+    p0: Vec3 = eqx.field(converter=_f64)
+    v0: Vec3 = eqx.field(converter=_f64)
+    Theta0: Vec3 = eqx.field(converter=_f64)
+    omega0: Vec3 = eqx.field(converter=_f64)
+    s0: Scalar = eqx.field(converter=_f64)
+    sdot0: Scalar | None
+    W_hat0: Float[Array, "n 3"] | None  # None: zeros
+    delta_hat0: Scalar = eqx.field(converter=_f64)
+    mu_m_hat0: Scalar = eqx.field(converter=_f64)
+    mu_J_hat0: Scalar = eqx.field(converter=_f64)
+    rho_J_hat0: Scalar = eqx.field(converter=_f64)
+
+
+SolverName = Literal["Tsit5", "Dopri5", "Dopri8", "Kvaerno5"]
+
+
+class SolverSettings(eqx.Module):
+    """ODE solver and its adaptive step-size control (diffrax).
+
+    Attributes:
+        solver: a diffrax solver name.
+        rtol, atol: PID step-size controller tolerances.
+        dt0: initial step, s.
+        max_steps: step budget; a run that exhausts it ends with ``max_steps_reached``.
+        dtmin: smallest step, s; a run that needs a smaller one ends with
+            ``step_size_collapsed`` (the loop has become too stiff to integrate,
+            typically as a barrier blows up) instead of grinding through max_steps.
+        save_dt: spacing of the saved time grid, s.
+    """
+
+    solver: SolverName = eqx.field(static=True, default="Tsit5")
+    rtol: float = eqx.field(static=True, default=1e-7)
+    atol: float = eqx.field(static=True, default=1e-9)
+    dt0: float = eqx.field(static=True, default=1e-4)
+    max_steps: int = eqx.field(static=True, default=1_000_000)
+    dtmin: float = eqx.field(static=True, default=1e-9)
+    save_dt: float = eqx.field(static=True, default=0.01)
+
+
+class Cylinder(eqx.Module):
+    """A static vertical cylinder (drawn in figures, reported as clearance)."""
+
+    centre: Float[Array, "2"] = eqx.field(converter=_f64)  # (x, y), m
+    radius: Scalar = eqx.field(converter=_f64)
+    z_min: Scalar = eqx.field(converter=_f64)
+    z_max: Scalar = eqx.field(converter=_f64)
+
+    def clearance(self, p: Vec3) -> Scalar:
+        """Horizontal distance from ``p`` to the cylinder surface (negative inside)."""
+        return jnp.linalg.norm(p[:2] - self.centre) - self.radius
+
+
+class Knowledge(eqx.Module):
+    """What a controller may use: the mission, its design constants, m and g."""
+
+    mission: Mission
+    design: Design
+    m: Scalar
+    g: Scalar
+
+
+class Scenario(eqx.Module):
+    """Everything a closed-loop run needs. Immutable; edit with ``eqx.tree_at``."""
+
+    name: str = eqx.field(static=True)
+    mission: Mission
+    plant: Plant
+    attacker: Attacker
+    design: Design
+    initial: InitialConditions
+    duration: float = eqx.field(static=True)
+    solver: SolverSettings = SolverSettings()
+    obstacles: tuple[Cylinder, ...] = ()
+    description: str = eqx.field(static=True, default="")
+
+    @property
+    def knowledge(self) -> Knowledge:
+        return Knowledge(mission=self.mission, design=self.design, m=self.plant.m, g=self.plant.g)
+
+    @property
+    def save_times(self) -> np.ndarray:
+        n = int(round(self.duration / self.solver.save_dt))
+        return np.linspace(0.0, self.duration, n + 1)
+
+
+# --- feasibility -----------------------------------------------------------------
+
+
+class InfeasibleScenarioError(ValueError):
+    """The scenario violates a constraint (or the barrier's domain) at t = 0."""
+
+
+class Feasibility(eqx.Module):
+    """The t = 0 figures of a scenario's constraints."""
+
+    d_a: float
+    Omega_a: float
+    d_e: float
+    eps: float
+    Omega_H: float
+    avoidability_sine: float  # |sin| of the angle between E_a/d_a and E_d/d_e
+
+    @property
+    def problems(self) -> list[str]:
+        out = []
+        if not self.d_a > self.Omega_a:
+            out.append(
+                f"safety constraint violated at t = 0: d_a = {self.d_a:.4g} m must exceed "
+                f"Omega_a(s0) = {self.Omega_a:.4g} m; move the attacker start p_a0 or lower Omega_a"
+            )
+        if not self.d_e > self.eps:
+            out.append(
+                f"performance constraint violated at t = 0: d_e = {self.d_e:.4g} m must exceed "
+                f"eps = {self.eps:.4g} m; start the vehicle off the path or lower eps"
+            )
+        if not self.Omega_H > 2 * self.eps:
+            out.append(
+                f"performance bound infeasible at t = 0: Omega_H = {self.Omega_H:.4g} m must exceed "
+                f"2 eps = {2 * self.eps:.4g} m (the barrier needs Omega_H2 > 0)"
+            )
+        if not self.d_e < self.Omega_H:
+            out.append(
+                f"performance constraint violated at t = 0: d_e = {self.d_e:.4g} m must be below "
+                f"Omega_H(s0, d_a0) = {self.Omega_H:.4g} m; start closer to p_d(s0, d_a0) or "
+                f"raise Omega_H"
+            )
+        return out
+
+    @property
+    def warnings(self) -> list[str]:
+        if self.avoidability_sine < 0.05:
+            return [
+                "Assumption 2.1 nearly fails at t = 0: the directions to the attacker and to "
+                f"p_d are almost collinear (|sin angle| = {self.avoidability_sine:.3g})"
+            ]
+        return []
+
+
+def feasibility(scenario: Scenario) -> Feasibility:
+    """Evaluate the constraints of ``scenario`` at t = 0."""
+    ic, mission = scenario.initial, scenario.mission
+    p, p_a, s = ic.p0, scenario.attacker.p_a0, ic.s0
+    E_a = p - p_a
+    d_a = jnp.linalg.norm(E_a)
+    E_d = p - mission.p_d(s, d_a)
+    d_e = jnp.linalg.norm(E_d)
+    cross = jnp.linalg.norm(jnp.cross(E_a / d_a, E_d / jnp.maximum(d_e, 1e-300)))
+    return Feasibility(
+        d_a=float(d_a),
+        Omega_a=float(mission.Omega_a(s)),
+        d_e=float(d_e),
+        eps=float(mission.eps),
+        Omega_H=float(mission.Omega_H(s, d_a)),
+        avoidability_sine=float(cross),
+    )
+
+
+def check_feasible(scenario: Scenario) -> Feasibility:
+    """Raise :class:`InfeasibleScenarioError` naming the numbers if t = 0 is infeasible."""
+    feas = feasibility(scenario)
+    if feas.problems:
+        raise InfeasibleScenarioError(f"scenario '{scenario.name}': " + "; ".join(feas.problems))
+    return feas
+
+
+def initial_path_speed(scenario: Scenario) -> Scalar:
+    """sdot(0): the given value, or ``v_d(s0, d_a(0))`` when unset."""
+    ic = scenario.initial
+    if ic.sdot0 is not None:
+        return _f64(ic.sdot0)
+    d_a0 = jnp.linalg.norm(ic.p0 - scenario.attacker.p_a0)
+    return _f64(scenario.mission.v_d(ic.s0, d_a0))
+
+
+def replace(scenario: Scenario, where: Callable, value) -> Scenario:
+    """Functional update, ``replace(sc, lambda s: s.plant.m, 5.0)`` (``eqx.tree_at``)."""
+    return eqx.tree_at(where, scenario, value, is_leaf=lambda x: x is None)
+
+
+__all__ = [
+    "Attacker",
+    "AttitudeGains",
+    "Cylinder",
+    "Design",
+    "Feasibility",
+    "InfeasibleScenarioError",
+    "InitialConditions",
+    "Knowledge",
+    "Mission",
+    "Plant",
+    "PositionGains",
+    "Scenario",
+    "SolverSettings",
+    "check_feasible",
+    "feasibility",
+    "initial_path_speed",
+    "replace",
+]

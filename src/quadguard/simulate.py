@@ -1,0 +1,372 @@
+"""The closed loop: plant + attacker + controller state, integrated with diffrax.
+
+:func:`closed_loop_vector_field` is the whole right-hand side as one pure function
+``f(t, y, args)``; :func:`solve` integrates it (jit-compilable and ``jax.vmap``-able
+over scenarios); :func:`simulate` is the host-side wrapper that checks feasibility,
+compiles, runs, times, and turns the solution into a :class:`SimulationResult` with
+every signal of Figs 4-10 on the saved time grid.
+
+Integration: explicit Runge-Kutta ``Tsit5`` (5th order, 4th-order embedded error
+estimate, FSAL) with a PID step-size controller at ``rtol = 1e-7``, ``atol = 1e-9``
+by default (``SolverSettings``). The loop is moderately stiff around the attacker
+encounter (the timing law's ``K_s = 100``, barrier curvature ``~ 1/eps^2``); an
+adaptive explicit method resolves it with steps of a few ms, which costs less than
+the Jacobians an implicit method would need (each one a derivative of a
+right-hand side that already holds second derivatives of V_p). ``Kvaerno5`` is
+selectable for comparison. See docs/numerics.md for the measurements.
+
+Constraint violations are diffrax events on the signed margins
+(:func:`quadguard.barrier.margins`), located by Newton's method on the dense
+interpolant. For a controller whose law is undefined past a violation
+(``terminates_on_violation``) the solve ends there and keeps everything up to it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float, PyTree
+
+from quadguard.barrier import geometry, margins
+from quadguard.controllers.base import AbstractController
+from quadguard.dynamics import PlantState, plant_vector_field
+from quadguard.scenario import Scenario, check_feasible
+
+Scalar = Float[Array, ""]
+
+MARGIN_NAMES = ("safety", "upper", "lower", "bound")
+MARGIN_TEXT = {
+    "safety": "safety constraint d_a > Omega_a(s) (eq 8)",
+    "upper": "performance constraint d_e < Omega_H(s, d_a) (eq 10)",
+    "lower": "performance constraint d_e > eps (eq 11)",
+    "bound": "barrier domain Omega_H(s, d_a) > 2 eps",
+}
+
+
+class ClosedLoopState(eqx.Module):
+    """Everything that is integrated: plant, attacker position, controller state."""
+
+    plant: PlantState
+    p_a: Float[Array, "3"]
+    controller: PyTree
+
+
+def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopState:
+    """d/dt of the closed loop: eqs (1)-(3) under the controller, and p_a' = v_a(Z_a)."""
+    scenario, controller = args
+    out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
+    plant = scenario.plant
+    plant_dot = plant_vector_field(
+        y.plant, out.F, out.tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t)
+    )
+    p_a_dot = scenario.attacker.law(y.plant.p - y.p_a)
+    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot)
+
+
+def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedLoopState:
+    ic = scenario.initial
+    return ClosedLoopState(
+        plant=PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0),
+        p_a=scenario.attacker.p_a0,
+        controller=controller.init(scenario),
+    )
+
+
+def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractController) -> dict:
+    s = controller_path_parameter(y.controller)
+    geo = geometry(scenario.mission, s, y.plant.p, y.p_a)
+    return margins(geo, scenario.mission.eps)
+
+
+def controller_path_parameter(state: PyTree) -> Scalar:
+    """Every quadguard controller carries the path parameter as ``state.s``."""
+    return state.s
+
+
+def _solver(name: str):
+    solvers = {
+        "Tsit5": diffrax.Tsit5,
+        "Dopri5": diffrax.Dopri5,
+        "Dopri8": diffrax.Dopri8,
+        "Kvaerno5": diffrax.Kvaerno5,
+    }
+    try:
+        return solvers[name]()
+    except KeyError:
+        raise ValueError(f"unknown solver '{name}'; choose one of {', '.join(solvers)}") from None
+
+
+class RawSolution(eqx.Module):
+    """What :func:`solve` returns (arrays only, so it batches under vmap)."""
+
+    ts: Float[Array, " n"]  # saved times; +inf past the end of the run
+    ys: ClosedLoopState  # saved states (leading axis n)
+    t_final: Scalar
+    y_final: ClosedLoopState
+    result: Array  # diffrax RESULTS code
+    event_mask: tuple  # one bool per margin in MARGIN_NAMES (+ non-finite)
+    num_steps: Array
+    num_accepted_steps: Array
+    num_rejected_steps: Array
+
+
+def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
+    """Integrate the closed loop over ``[0, scenario.duration]``. Pure and jittable."""
+    settings = scenario.solver
+    ts = jnp.asarray(scenario.save_times)
+    args = (scenario, controller)
+
+    def make_cond(name):
+        def cond(t, y, args, **kwargs):
+            return _margins_of(y, scenario, controller)[name]
+
+        return cond
+
+    def nonfinite(t, y, args, **kwargs):
+        leaves = jax.tree_util.tree_leaves(y)
+        return ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+    conds = tuple(make_cond(name) for name in MARGIN_NAMES) if controller.terminates_on_violation else ()
+    event = diffrax.Event(
+        cond_fn=conds + (nonfinite,),
+        root_finder=optx.Newton(rtol=1e-10, atol=1e-10),
+    )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(closed_loop_vector_field),
+        _solver(settings.solver),
+        t0=0.0,
+        t1=scenario.duration,
+        dt0=settings.dt0,
+        y0=initial_state(scenario, controller),
+        args=args,
+        saveat=diffrax.SaveAt(ts=ts, t1=True),
+        stepsize_controller=diffrax.PIDController(
+            rtol=settings.rtol, atol=settings.atol, dtmin=settings.dtmin, force_dtmin=False
+        ),
+        event=event,
+        max_steps=settings.max_steps,
+        throw=False,
+    )
+    n = ts.shape[0]
+    ys = jax.tree_util.tree_map(lambda x: x[:n], sol.ys)
+    y_final = jax.tree_util.tree_map(lambda x: x[n], sol.ys)
+    mask = tuple(sol.event_mask) if sol.event_mask is not None else ()
+    if not controller.terminates_on_violation:
+        mask = (jnp.array(False),) * len(MARGIN_NAMES) + mask
+    return RawSolution(
+        ts=sol.ts[:n],
+        ys=ys,
+        t_final=sol.ts[n],
+        y_final=y_final,
+        result=sol.result._value,
+        event_mask=mask,
+        num_steps=sol.stats["num_steps"],
+        num_accepted_steps=sol.stats["num_accepted_steps"],
+        num_rejected_steps=sol.stats["num_rejected_steps"],
+    )
+
+
+def outputs(scenario: Scenario, controller: AbstractController, t: Scalar, y: ClosedLoopState) -> dict:
+    """Every signal of Figs 4-10 at one (t, y): the controller's outputs, the
+    geometry and the margins."""
+    out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
+    geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
+    marg = margins(geo, scenario.mission.eps)
+    sig = {
+        "p": y.plant.p,
+        "v": y.plant.v,
+        "Theta": y.plant.Theta,
+        "omega": y.plant.omega,
+        "p_a": y.p_a,
+        "p_d": geo.p_d,
+        "Theta_d": out.Theta_d,
+        "u": out.u,
+        "F": out.F,
+        "tau": out.tau,
+        "s": out.s,
+        "sdot": out.sdot,
+        "v_d": out.v_d,
+        "d_a": geo.d_a,
+        "d_e": geo.d_e,
+        "Omega_a": geo.Omega_a,
+        "Omega_H": geo.Omega_H,
+        "eps": jnp.broadcast_to(scenario.mission.eps, geo.d_a.shape),
+        **{f"margin_{k}": v for k, v in marg.items()},
+        **{f"ctrl_{k}": v for k, v in out.signals.items()},
+    }
+    if scenario.obstacles:
+        sig["obstacle_clearance"] = jnp.stack([c.clearance(y.plant.p) for c in scenario.obstacles])
+    return sig
+
+
+def trajectory_outputs(scenario: Scenario, controller: AbstractController, ts, ys) -> dict:
+    """:func:`outputs` over a saved trajectory (vmapped over time)."""
+    return jax.vmap(lambda t, y: outputs(scenario, controller, t, y))(ts, ys)
+
+
+# --- host side ----------------------------------------------------------------------
+
+
+_RESULT_NAMES = {
+    int(diffrax.RESULTS.successful._value): "completed",
+    int(diffrax.RESULTS.event_occurred._value): "event",
+    int(diffrax.RESULTS.max_steps_reached._value): "max_steps_reached",
+    int(diffrax.RESULTS.dt_min_reached._value): "step_size_collapsed",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Violation:
+    constraint: str  # one of MARGIN_NAMES, or "non_finite"
+    t: float
+    description: str
+
+
+@dataclasses.dataclass
+class SimulationResult:
+    """A finished (or stopped) run: the saved signals and how it ended.
+
+    Attributes:
+        t: saved times, s (up to the end of the run; the last one is the end time).
+        signals: name -> array with leading axis ``len(t)`` (see :func:`outputs`).
+        status: ``completed``, ``constraint_violated``, ``non_finite``,
+            ``step_size_collapsed``, ``max_steps_reached`` or ``solver_failed``.
+        violation: which constraint ended the run and when, if one did.
+    """
+
+    scenario: Scenario
+    controller: AbstractController
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+    status: str
+    violation: Violation | None
+    num_steps: int
+    num_accepted_steps: int
+    num_rejected_steps: int
+    wall_time_s: float
+    compile_time_s: float
+    raw: RawSolution | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "completed"
+
+    @property
+    def message(self) -> str:
+        if self.status == "completed":
+            return f"completed {self.t[-1]:.3f} s"
+        if self.violation is not None:
+            return f"{self.violation.description} violated at t = {self.violation.t:.4f} s"
+        if self.status == "step_size_collapsed":
+            closest = min(MARGIN_NAMES, key=lambda k: float(self.signals[f"margin_{k}"][-1]))
+            return (
+                f"stopped at t = {self.t[-1]:.4f} s: the step size fell below "
+                f"{self.scenario.solver.dtmin:g} s, the loop became too stiff to integrate "
+                f"(closest constraint: {MARGIN_TEXT[closest]}, margin "
+                f"{float(self.signals[f'margin_{closest}'][-1]):.3g})"
+            )
+        if self.status == "max_steps_reached":
+            return (
+                f"stopped at t = {self.t[-1]:.4f} s: the solver used its {self.scenario.solver.max_steps} "
+                "steps (raise SolverSettings.max_steps, or the loop has become too stiff)"
+            )
+        return f"stopped at t = {self.t[-1]:.4f} s: {self.status}"
+
+
+def classify(raw: RawSolution, scenario: Scenario) -> tuple[str, Violation | None]:
+    """Status and violation of one (unbatched) raw solution, on the host."""
+    code = int(raw.result)
+    t_final = float(raw.t_final)
+    mask = [bool(m) for m in raw.event_mask]
+    names = list(MARGIN_NAMES) + ["non_finite"]
+    kind = _RESULT_NAMES.get(code, "solver_failed")
+    if kind == "event":
+        hit = names[mask.index(True)] if any(mask) else "non_finite"
+        if hit == "non_finite":
+            return "non_finite", Violation("non_finite", t_final, "a state became non-finite")
+        return "constraint_violated", Violation(hit, t_final, MARGIN_TEXT[hit])
+    return kind, None
+
+
+def to_result(
+    raw: RawSolution,
+    scenario: Scenario,
+    controller: AbstractController,
+    wall_time_s: float = float("nan"),
+    compile_time_s: float = float("nan"),
+) -> SimulationResult:
+    """Host-side :class:`SimulationResult` from one (unbatched) raw solution."""
+    status, violation = classify(raw, scenario)
+    ts = np.asarray(raw.ts)
+    t_final = float(raw.t_final)
+    keep = np.isfinite(ts) & (ts <= t_final)
+    ys = jax.tree_util.tree_map(lambda x: np.asarray(x)[keep], raw.ys)
+    ts = ts[keep]
+    if not ts.size or t_final > ts[-1] + 1e-12:
+        # append the end state (event time, or the last step of a failed run)
+        ys = jax.tree_util.tree_map(
+            lambda a, b: np.concatenate([a, np.asarray(b)[None]], axis=0), ys, raw.y_final
+        )
+        ts = np.append(ts, t_final)
+    finite = np.all(np.stack([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))) for x in jax.tree_util.tree_leaves(ys)]), axis=0)
+    if not finite.all():  # keep what was computed before the first non-finite state
+        first_bad = int(np.argmin(finite))
+        ts = ts[:first_bad]
+        ys = jax.tree_util.tree_map(lambda x: x[:first_bad], ys)
+    signals = jax.tree_util.tree_map(
+        np.asarray, _trajectory_outputs_jit(scenario, controller, jnp.asarray(ts), ys)
+    )
+    return SimulationResult(
+        scenario=scenario,
+        controller=controller,
+        t=ts,
+        signals=signals,
+        status=status,
+        violation=violation,
+        num_steps=int(raw.num_steps),
+        num_accepted_steps=int(raw.num_accepted_steps),
+        num_rejected_steps=int(raw.num_rejected_steps),
+        wall_time_s=wall_time_s,
+        compile_time_s=compile_time_s,
+        raw=raw,
+    )
+
+
+_solve_jit = eqx.filter_jit(solve)
+_trajectory_outputs_jit = eqx.filter_jit(trajectory_outputs)
+
+
+def simulate(
+    scenario: Scenario,
+    controller: AbstractController,
+    *,
+    check: bool = True,
+) -> SimulationResult:
+    """Run one closed loop.
+
+    Checks feasibility at t = 0 first (raising
+    :class:`~quadguard.scenario.InfeasibleScenarioError` with the numbers), then
+    compiles (timed separately), integrates and evaluates every output signal.
+    """
+    if check:
+        check_feasible(scenario)
+    t0 = time.perf_counter()
+    compiled = _solve_jit.lower(scenario, controller).compile()
+    compile_time = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    raw = compiled(scenario, controller)
+    jax.block_until_ready(raw)
+    wall = time.perf_counter() - t0
+    return to_result(raw, scenario, controller, wall_time_s=wall, compile_time_s=compile_time)
+
+
+def raw_to_numpy(raw: RawSolution) -> Any:
+    return jax.tree_util.tree_map(np.asarray, raw)
