@@ -13,8 +13,8 @@ jax.config.update("jax_enable_x64", True)
 
 from quadguard import scenarios  # noqa: E402
 from quadguard.controllers import CompositeBarrier  # noqa: E402
+from quadguard.errors import InfeasibleScenarioError, QuadguardError, ScenarioError  # noqa: E402
 from quadguard.scenario import (  # noqa: E402
-    InfeasibleScenarioError,
     Scenario,
     check_feasible,
     feasibility,
@@ -24,6 +24,8 @@ from quadguard.simulate import SimulationResult, simulate, solve  # noqa: E402
 __all__ = [
     "CompositeBarrier",
     "InfeasibleScenarioError",
+    "QuadguardError",
+    "ScenarioError",
     "Scenario",
     "SimulationResult",
     "check_feasible",

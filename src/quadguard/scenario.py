@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from quadguard.errors import InfeasibleScenarioError
 from quadguard.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
@@ -214,10 +215,6 @@ class Scenario(eqx.Module):
 
 
 # --- feasibility -----------------------------------------------------------------
-
-
-class InfeasibleScenarioError(ValueError):
-    """The scenario violates a constraint (or the barrier's domain) at t = 0."""
 
 
 class Feasibility(eqx.Module):
