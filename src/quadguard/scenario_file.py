@@ -1,0 +1,1030 @@
+"""Scenario files: a scenario as TOML data, validated before anything runs.
+
+A scenario file holds everything :class:`~quadguard.scenario.Scenario` holds - the
+mission functions ``p_d(s, d_a)``, ``v_d(s, d_a)``, ``Omega_a(s)``,
+``Omega_H(s, d_a)``, ``psi_d(t)`` and ``eps``; the plant ``m, J, g, N_1(t), N_2(t)``;
+the attacker law ``v_a`` and start; the design gains, adaptation rates and RBF
+network; initial conditions and estimates; horizon, solver settings and obstacles.
+Functions are expression text in the small language of :mod:`quadguard.expr`,
+compiled to JAX functions (derivatives by autodiff); nothing from a file is ever
+executed. The format reference is ``docs/scenario-files.md``.
+
+Checks, in order, each ending in one :class:`~quadguard.errors.ScenarioError` line
+``FILE: field a.b.c: what is wrong; allowed: ...``:
+
+1. the file is readable UTF-8 TOML of bounded size;
+2. the structure (pydantic v2, ``extra="forbid"``, strict types): unknown keys are
+   rejected with the nearest valid name, physical ranges are checked (``m > 0``,
+   ``J`` symmetric positive definite, ``eps > 0``, gains and rates ``> 0``, ...);
+3. every expression against the whitelist and the variables of its field;
+4. every function finite, with finite derivatives, at t = 0;
+5. feasibility at t = 0 (``d_a > Omega_a``, ``eps < d_e < Omega_H``,
+   ``Omega_H > 2 eps``) and the avoidability of Assumption 2.1 (an
+   :class:`~quadguard.errors.InfeasibleScenarioError`; a :class:`ScenarioWarning`
+   when it nearly fails).
+
+Public functions: :func:`load_scenario`, :func:`load_scenario_file`,
+:func:`build_scenario` (from an already parsed dict), :func:`dump_scenario`, and
+:func:`add_parser` for ``quadguard scenario check|show``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import sys
+import tomllib
+import types
+import typing
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
+
+from quadguard.attacker import PaperAttackerLaw, PursuitAttackerLaw
+from quadguard.disturbances import CosineDisturbance, ZeroDisturbance
+from quadguard.errors import InfeasibleScenarioError, ScenarioError
+from quadguard.expr import (
+    ATTACKER_VARIABLES,
+    RESERVED_NAMES,
+    Expression,
+    ExpressionAttackerLaw,
+    ExpressionError,
+    VectorExpression,
+    compile_expression,
+    compile_vector,
+    expression_params,
+)
+from quadguard.rbf import RBFNetwork
+from quadguard.scenario import (
+    Attacker,
+    AttitudeGains,
+    Cylinder,
+    Design,
+    Feasibility,
+    InitialConditions,
+    Mission,
+    Plant,
+    PositionGains,
+    Scenario,
+    SolverSettings,
+    feasibility,
+)
+
+#: largest scenario file read, bytes
+MAX_FILE_BYTES = 1_000_000
+#: most saved time points a file may ask for (duration / save_dt)
+MAX_SAVE_POINTS = 2_000_000
+#: most RBF nodes
+MAX_RBF_NODES = 512
+#: most named parameters, obstacles
+MAX_PARAMS = 256
+MAX_OBSTACLES = 64
+#: |sin| of the angle between E_a and E_d below which Assumption 2.1 fails outright
+AVOIDABILITY_FAIL = 1e-6
+
+#: the variables each expression field may use
+FIELD_VARIABLES: dict[str, tuple[str, ...]] = {
+    "mission.p_d": ("s", "d_a"),
+    "mission.v_d": ("s", "d_a"),
+    "mission.Omega_a": ("s",),
+    "mission.Omega_H": ("s", "d_a"),
+    "mission.psi_d": ("t",),
+    "plant.N1": ("t",),
+    "plant.N2": ("t",),
+    "attacker.v_a": ATTACKER_VARIABLES,
+}
+_ALL_VARIABLES = frozenset(v for vs in FIELD_VARIABLES.values() for v in vs)
+
+
+class ScenarioWarning(UserWarning):
+    """A scenario is valid but close to an assumption's limit (e.g. Assumption 2.1)."""
+
+
+# --- the schema -------------------------------------------------------------------
+
+
+def _num(allowed: str, **constraints) -> Any:
+    return Annotated[float, Field(allow_inf_nan=False, description=allowed, **constraints)]
+
+
+Finite = _num("a finite number")
+Positive = _num("a finite number > 0", gt=0)
+NonNegative = _num("a finite number >= 0", ge=0)
+Vec3 = Annotated[
+    list[Finite], Field(min_length=3, max_length=3, description="a list of 3 finite numbers")
+]
+ExprText = Annotated[str, Field(max_length=2000)]
+
+
+def _expr(variables: tuple[str, ...]) -> Any:
+    return Annotated[ExprText, Field(description=f"an expression (string) in {', '.join(variables)}")]
+
+
+def _expr3(variables: tuple[str, ...]) -> Any:
+    return Annotated[
+        list[ExprText],
+        Field(
+            min_length=3,
+            max_length=3,
+            description=f"a list of 3 expressions (strings) in {', '.join(variables)}",
+        ),
+    ]
+
+
+def _fail(problem: str, allowed: str):
+    raise PydanticCustomError("quadguard", "{problem}; allowed: {allowed}", {"problem": problem, "allowed": allowed})
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class MissionTable(_Table):
+    """``[mission]``: the path-following task and its dynamic constraints."""
+
+    p_d: _expr3(("s", "d_a"))
+    v_d: _expr(("s", "d_a"))
+    Omega_a: _expr(("s",))
+    Omega_H: _expr(("s", "d_a"))
+    psi_d: _expr(("t",)) = "0"
+    eps: Positive
+
+
+class PlantTable(_Table):
+    """``[plant]``: the true vehicle."""
+
+    m: Positive
+    J: Annotated[
+        list[Vec3],
+        Field(min_length=3, max_length=3, description="a symmetric positive definite 3 x 3 matrix (3 rows of 3)"),
+    ]
+    g: Positive = 9.81
+    N1: _expr3(("t",)) = ["0", "0", "0"]
+    N2: _expr3(("t",)) = ["0", "0", "0"]
+
+    @field_validator("J")
+    @classmethod
+    def _spd(cls, J):
+        A = np.asarray(J, dtype=float)
+        if not np.allclose(A, A.T, rtol=1e-12, atol=1e-15):
+            _fail("J is not symmetric", "a symmetric positive definite 3 x 3 matrix, kg m^2")
+        eig = np.linalg.eigvalsh(A)
+        if not eig.min() > 0:
+            _fail(
+                f"J is not positive definite (smallest eigenvalue {eig.min():.4g})",
+                "a symmetric positive definite 3 x 3 matrix, kg m^2",
+            )
+        return J
+
+
+class AttackerTable(_Table):
+    """``[attacker]``: the attacker law ``p_a' = v_a(Z_a)`` and start."""
+
+    v_a: _expr3(ATTACKER_VARIABLES)
+    p_a0: Vec3
+
+
+class PositionGainsTable(_Table):
+    """``[design.position]``: gains and adaptation rates of eqs 18, 24, 27, 29-31."""
+
+    K_e: Positive
+    K_a: Positive
+    K_v: Positive
+    K_s: Positive
+    n_delta_a: Positive
+    sigma_delta_a: Positive
+    n_wa: Positive
+    sigma_wa: Positive
+    n_mu_m: Positive
+    sigma_mu_m: Positive
+
+
+class AttitudeGainsTable(_Table):
+    """``[design.attitude]``: gains and adaptation rates of eqs 40-43, 60."""
+
+    K_Theta: Positive
+    nu: Positive
+    K_omega: Positive
+    n_rho_J: Positive
+    sigma_rho_J: Positive
+    n_mu_J: Positive
+    sigma_mu_J: Positive
+
+
+class RBFTable(_Table):
+    """``[design.rbf]``: centres ``nu_k`` (rows) and widths ``zeta_k``."""
+
+    nu: Annotated[
+        list[Vec3],
+        Field(min_length=1, max_length=MAX_RBF_NODES, description="a list of n centres, each 3 finite numbers"),
+    ]
+    zeta: Annotated[
+        list[Positive],
+        Field(min_length=1, max_length=MAX_RBF_NODES, description="a list of n widths > 0, one per centre"),
+    ]
+
+    @model_validator(mode="after")
+    def _same_n(self):
+        if len(self.zeta) != len(self.nu):
+            _fail(
+                f"{len(self.nu)} centres nu but {len(self.zeta)} widths zeta",
+                "one width zeta_k per centre nu_k",
+            )
+        return self
+
+
+class DesignTable(_Table):
+    """``[design]``: controller constants."""
+
+    eps_r: Positive
+    position: PositionGainsTable
+    attitude: AttitudeGainsTable
+    rbf: RBFTable
+
+
+class InitialTable(_Table):
+    """``[initial]``: initial state and adaptive estimates."""
+
+    p0: Vec3
+    v0: Vec3 = [0.0, 0.0, 0.0]
+    Theta0: Vec3 = [0.0, 0.0, 0.0]
+    omega0: Vec3 = [0.0, 0.0, 0.0]
+    s0: Finite = 0.0
+    sdot0: Finite | None = None
+    W_hat0: Annotated[
+        list[Vec3] | None, Field(description="n rows of 3 finite numbers (n = number of RBF centres)")
+    ] = None
+    delta_hat0: NonNegative = 0.0
+    mu_m_hat0: NonNegative = 0.0
+    mu_J_hat0: NonNegative = 0.0
+    rho_J_hat0: Positive = 1.0
+
+    @field_validator("Theta0")
+    @classmethod
+    def _attitude_range(cls, Theta0):
+        for i, name in enumerate(("roll phi", "pitch theta")):
+            if not abs(Theta0[i]) < math.pi / 2:
+                _fail(
+                    f"initial {name} = {Theta0[i]:.4g} rad is outside the Euler-angle chart",
+                    "|phi|, |theta| < pi/2 rad",
+                )
+        return Theta0
+
+
+class SolverTable(_Table):
+    """``[solver]``: the ODE solver and its step-size control."""
+
+    solver: Literal["Tsit5", "Dopri5", "Dopri8", "Kvaerno5"] = "Tsit5"
+    rtol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False, description="a number in (0, 1)")] = 1e-7
+    atol: Positive = 1e-9
+    dt0: Positive = 1e-4
+    max_steps: Annotated[int, Field(gt=0, le=100_000_000, description="an integer in 1 .. 10^8")] = 1_000_000
+    dtmin: Positive = 1e-9
+    save_dt: Positive = 0.01
+
+    @model_validator(mode="after")
+    def _steps(self):
+        if not self.dtmin <= self.dt0:
+            _fail(f"dtmin = {self.dtmin:g} s exceeds dt0 = {self.dt0:g} s", "dtmin <= dt0")
+        return self
+
+
+class CylinderTable(_Table):
+    """``[[obstacles]]``: a vertical cylinder (drawn in figures, reported as clearance)."""
+
+    centre: Annotated[list[Finite], Field(min_length=2, max_length=2, description="a list of 2 finite numbers (x, y), m")]
+    radius: Positive
+    z_min: Finite
+    z_max: Finite
+
+    @model_validator(mode="after")
+    def _z(self):
+        if not self.z_min < self.z_max:
+            _fail(f"z_min = {self.z_min:g} is not below z_max = {self.z_max:g}", "z_min < z_max")
+        return self
+
+
+class ScenarioTable(_Table):
+    """The whole file."""
+
+    name: Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$", description="a name of letters, digits, _ . -")] | None = None
+    description: Annotated[str, Field(max_length=2000)] = ""
+    duration: Annotated[float, Field(gt=0, allow_inf_nan=False, description="the horizon, a number of seconds > 0")]
+    params: Annotated[dict[str, Finite], Field(max_length=MAX_PARAMS, description="a table of name = finite number")] = {}
+    mission: MissionTable
+    plant: PlantTable
+    attacker: AttackerTable
+    design: DesignTable
+    initial: InitialTable
+    solver: SolverTable = SolverTable()
+    obstacles: Annotated[list[CylinderTable], Field(max_length=MAX_OBSTACLES)] = []
+    sweep: Annotated[dict[str, Any] | None, Field(description="a table of PATH = distribution string")] = None
+
+    @field_validator("params")
+    @classmethod
+    def _param_names(cls, params):
+        for k in params:
+            if not k.isidentifier() or not k.isascii() or k.startswith("_"):
+                _fail(f"parameter name '{k}' is not a plain identifier", "names of letters, digits and _, not starting with _ or a digit")
+            if k in RESERVED_NAMES or k in _ALL_VARIABLES:
+                _fail(
+                    f"parameter name '{k}' is taken by a function, constant or variable",
+                    "names other than " + ", ".join(sorted(RESERVED_NAMES | _ALL_VARIABLES)),
+                )
+        return params
+
+    @field_validator("sweep")
+    @classmethod
+    def _sweep(cls, sweep):
+        if sweep is None:
+            return None
+        return _flatten_sweep(sweep, "")
+
+    @model_validator(mode="after")
+    def _horizon(self):
+        n = self.duration / self.solver.save_dt
+        if n > MAX_SAVE_POINTS:
+            _fail(
+                f"duration / solver.save_dt = {n:.3g} saved points",
+                f"at most {MAX_SAVE_POINTS} saved points (raise solver.save_dt or shorten the run)",
+            )
+        if self.initial.W_hat0 is not None and len(self.initial.W_hat0) != len(self.design.rbf.nu):
+            _fail(
+                f"initial.W_hat0 has {len(self.initial.W_hat0)} rows but there are {len(self.design.rbf.nu)} RBF centres",
+                "initial.W_hat0 with one row of 3 per RBF centre, or omit it for zeros",
+            )
+        return self
+
+
+def _flatten_sweep(table: Mapping, prefix: str, depth: int = 0) -> dict[str, str]:
+    out: dict[str, str] = {}
+    if depth > 8:
+        _fail(f"sweep table nested too deep at '{prefix}'", "PATH = 'distribution' entries")
+    for k, v in table.items():
+        path = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, Mapping):
+            out.update(_flatten_sweep(v, path, depth + 1))
+        elif isinstance(v, str):
+            out[path] = v
+        else:
+            _fail(
+                f"sweep entry '{path}' is {_describe_input(v)}, not a string",
+                "PATH = \"distribution\" strings, e.g. \"plant.m\" = \"uniform(3.5, 4.5)\"",
+            )
+    return out
+
+
+# --- turning pydantic's errors into one line --------------------------------------
+
+
+def _unwrap_model(annotation) -> type[BaseModel] | None:
+    """The BaseModel class inside ``annotation`` (through Annotated, Optional, list)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        found = _unwrap_model(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _walk(loc: tuple) -> tuple[type[BaseModel] | None, Any]:
+    """(innermost model reached, FieldInfo of the last named field) along ``loc``."""
+    model: type[BaseModel] | None = ScenarioTable
+    info = None
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        if model is None or part not in model.model_fields:
+            break
+        info = model.model_fields[part]
+        model = _unwrap_model(info.annotation)
+        if model is None:
+            break
+    return model, info
+
+
+def _container(loc: tuple) -> type[BaseModel] | None:
+    model: type[BaseModel] | None = ScenarioTable
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        if model is None or part not in model.model_fields:
+            return None
+        model = _unwrap_model(model.model_fields[part].annotation)
+    return model
+
+
+def _path(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _describe_input(x) -> str:
+    if isinstance(x, bool):
+        return f"the boolean {str(x).lower()}"
+    if isinstance(x, str):
+        shown = x if len(x) <= 30 else x[:27] + "..."
+        return f"the string {shown!r}"
+    if isinstance(x, (int, float)):
+        return f"the number {x!r}"
+    if isinstance(x, Mapping):
+        return "a table"
+    if isinstance(x, list):
+        return f"a list of {len(x)} item(s)"
+    return f"a {type(x).__name__}"
+
+
+def _allowed_for(loc: tuple, fallback: str) -> str:
+    _, info = _walk(loc)
+    if info is not None and info.description:
+        return info.description
+    return fallback
+
+
+def _keys_of(model: type[BaseModel]) -> list[str]:
+    return list(model.model_fields)
+
+
+def _one_line(err: dict) -> str:
+    """``field a.b.c: what is wrong; allowed: ...`` for one pydantic error."""
+    loc = tuple(err["loc"])
+    typ = err["type"]
+    inp = err.get("input")
+    ctx = err.get("ctx") or {}
+    path = _path(loc)
+    if typ == "quadguard":
+        return f"field {path}: {err['msg']}"
+    if typ == "extra_forbidden":
+        parent = _container(loc[:-1])
+        keys = _keys_of(parent) if parent is not None else []
+        key = str(loc[-1])
+        near = difflib.get_close_matches(key, keys, n=1, cutoff=0.6) or difflib.get_close_matches(
+            key.lower(), [k.lower() for k in keys], n=1, cutoff=0.6
+        )
+        if near and near[0] not in keys:
+            near = [k for k in keys if k.lower() == near[0]]
+        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        return f"field {path}: unknown key '{key}'{hint}; allowed: {', '.join(keys)}"
+    if typ == "missing":
+        parent = _container(loc[:-1])
+        sub = _container(loc)
+        if sub is not None and sub is not parent:
+            keys = ", ".join(_keys_of(sub))
+            return f"field {path}: missing section [{path}]; allowed: a table with keys {keys}"
+        return f"field {path}: missing required key '{loc[-1]}'; allowed: {_allowed_for(loc, 'see docs/scenario-files.md')}"
+    allowed = _allowed_for(loc, "see docs/scenario-files.md")
+    if typ in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
+        want = "an integer" if typ.startswith("int") else "a number"
+        return f"field {path}: expected {want}, got {_describe_input(inp)}; allowed: {allowed}"
+    if typ == "finite_number":
+        return f"field {path}: {inp!r} is not a finite number; allowed: {allowed}"
+    if typ in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        sym = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[typ]
+        bound = next(iter(ctx.values()), "?")
+        return f"field {path}: {inp!r} is out of range (must be {sym} {bound}); allowed: {allowed}"
+    if typ in ("string_type", "string_too_long", "string_pattern_mismatch", "string_too_short"):
+        what = {
+            "string_type": f"expected a string, got {_describe_input(inp)}",
+            "string_too_long": f"text longer than {ctx.get('max_length')} characters",
+            "string_too_short": "empty text",
+            "string_pattern_mismatch": f"{_describe_input(inp)} has characters outside the allowed set",
+        }[typ]
+        return f"field {path}: {what}; allowed: {allowed}"
+    if typ in ("list_type", "too_short", "too_long"):
+        what = f"expected a list, got {_describe_input(inp)}" if typ == "list_type" else f"{_describe_input(inp)}"
+        return f"field {path}: {what}; allowed: {allowed}"
+    if typ in ("model_type", "dict_type", "model_attributes_type"):
+        sub = _container(loc)
+        keys = f"a table with keys {', '.join(_keys_of(sub))}" if sub is not None else allowed
+        return f"field {path}: expected a table, got {_describe_input(inp)}; allowed: {keys}"
+    if typ == "literal_error":
+        return f"field {path}: {_describe_input(inp)} is not a choice; allowed: {ctx.get('expected', allowed)}"
+    return f"field {path}: {err.get('msg', 'invalid value')}; allowed: {allowed}"
+
+
+def _single_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+# --- building a Scenario ----------------------------------------------------------
+
+
+def _located(exc: ExpressionError, field: str, source: str) -> ExpressionError:
+    return exc.located(field=field if not exc.field else exc.field, source=source)
+
+
+def _compile_fields(table: ScenarioTable, source: str) -> dict[str, Any]:
+    params = dict(table.params)
+    mi, pl, at = table.mission, table.plant, table.attacker
+
+    def vec(texts, key):
+        try:
+            return compile_vector(texts, FIELD_VARIABLES[key], params, field=key)
+        except ExpressionError as exc:
+            raise exc.located(source=source) from None
+
+    def one(text, key):
+        try:
+            return compile_expression(text, FIELD_VARIABLES[key], params, field=key)
+        except ExpressionError as exc:
+            raise exc.located(source=source) from None
+
+    return {
+        "p_d": vec(mi.p_d, "mission.p_d"),
+        "v_d": one(mi.v_d, "mission.v_d"),
+        "Omega_a": one(mi.Omega_a, "mission.Omega_a"),
+        "Omega_H": one(mi.Omega_H, "mission.Omega_H"),
+        "psi_d": one(mi.psi_d, "mission.psi_d"),
+        "N1": vec(pl.N1, "plant.N1"),
+        "N2": vec(pl.N2, "plant.N2"),
+        "v_a": ExpressionAttackerLaw(vec(at.v_a, "attacker.v_a")),
+    }
+
+
+def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -> Scenario:
+    mi, pl, at, de, ic, so = table.mission, table.plant, table.attacker, table.design, table.initial, table.solver
+    arr = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64))  # noqa: E731
+    return Scenario(
+        name=table.name or default_name,
+        description=table.description,
+        mission=Mission(
+            p_d=fns["p_d"], v_d=fns["v_d"], Omega_a=fns["Omega_a"], Omega_H=fns["Omega_H"], psi_d=fns["psi_d"], eps=mi.eps
+        ),
+        plant=Plant(m=pl.m, J=arr(pl.J), g=pl.g, N1=fns["N1"], N2=fns["N2"]),
+        attacker=Attacker(law=fns["v_a"], p_a0=arr(at.p_a0)),
+        design=Design(
+            position=PositionGains(**de.position.model_dump()),
+            attitude=AttitudeGains(**de.attitude.model_dump()),
+            eps_r=de.eps_r,
+            rbf=RBFNetwork(nu=arr(de.rbf.nu), zeta=arr(de.rbf.zeta)),
+        ),
+        initial=InitialConditions(
+            p0=arr(ic.p0),
+            v0=arr(ic.v0),
+            Theta0=arr(ic.Theta0),
+            omega0=arr(ic.omega0),
+            s0=ic.s0,
+            sdot0=None if ic.sdot0 is None else jnp.asarray(ic.sdot0, dtype=jnp.float64),
+            W_hat0=None if ic.W_hat0 is None else arr(ic.W_hat0),
+            delta_hat0=ic.delta_hat0,
+            mu_m_hat0=ic.mu_m_hat0,
+            mu_J_hat0=ic.mu_J_hat0,
+            rho_J_hat0=ic.rho_J_hat0,
+        ),
+        duration=float(table.duration),
+        solver=SolverSettings(**so.model_dump()),
+        obstacles=tuple(
+            Cylinder(centre=arr(c.centre), radius=c.radius, z_min=c.z_min, z_max=c.z_max) for c in table.obstacles
+        ),
+    )
+
+
+def _check_finite_at_start(sc: Scenario, source: str) -> None:
+    """Every function finite, and the mission functions' derivatives finite, at t = 0."""
+    ic, mi = sc.initial, sc.mission
+    s0 = jnp.asarray(ic.s0, dtype=jnp.float64)
+    Z_a = ic.p0 - sc.attacker.p_a0
+    d_a = jnp.linalg.norm(Z_a)
+    t0 = jnp.asarray(0.0)
+    at = f"at t = 0 (s = {float(s0):.4g}, d_a = {float(d_a):.4g})"
+    checks = [
+        ("mission.p_d", mi.p_d, (s0, d_a), True),
+        ("mission.v_d", mi.v_d, (s0, d_a), True),
+        ("mission.Omega_a", mi.Omega_a, (s0,), True),
+        ("mission.Omega_H", mi.Omega_H, (s0, d_a), True),
+        ("mission.psi_d", mi.psi_d, (t0,), True),
+        ("plant.N1", sc.plant.N1, (t0,), False),
+        ("plant.N2", sc.plant.N2, (t0,), False),
+        ("attacker.v_a", sc.attacker.law, (Z_a,), False),
+    ]
+    allowed = "expressions that are finite, with finite derivatives, along the run"
+    for field, fn, args, differentiate in checks:
+        value = np.asarray(fn(*args))
+        if not np.all(np.isfinite(value)):
+            raise ScenarioError(f"{source}: field {field}: evaluates to {value.tolist()} {at}; allowed: {allowed}")
+        if differentiate:
+            jac = jax.jacfwd(fn, argnums=tuple(range(len(args))))(*args)
+            if not all(np.all(np.isfinite(np.asarray(j))) for j in jax.tree_util.tree_leaves(jac)):
+                raise ScenarioError(f"{source}: field {field}: its derivative is not finite {at}; allowed: {allowed}")
+    if sc.initial.sdot0 is None:
+        pass  # sdot(0) = v_d(s0, d_a0), checked finite above
+
+
+def _feasibility_problems(feas: Feasibility) -> list[str]:
+    problems = list(feas.problems)
+    if feas.avoidability_sine < AVOIDABILITY_FAIL and not problems:
+        problems.append(
+            "Assumption 2.1 fails at t = 0: the directions to the attacker and to p_d are collinear "
+            f"(|sin angle| = {feas.avoidability_sine:.3g}); move p0, p_a0 or the path start"
+        )
+    return problems
+
+
+def build_scenario(
+    data: Mapping[str, Any], source: str = "<scenario>", *, check: bool = True, default_name: str = "scenario"
+) -> tuple[Scenario, dict[str, str] | None]:
+    """A validated :class:`Scenario` (and the raw ``[sweep]`` table) from parsed TOML data.
+
+    Args:
+        data: the file's content as a dict (what ``tomllib.load`` returns).
+        source: the file name, for error messages.
+        check: check feasibility at t = 0 (else only structure, expressions and
+            finiteness).
+        default_name: the scenario's name when the data has no ``name``.
+
+    Raises:
+        ScenarioError: one line naming the file, the field, what is wrong and what is
+            allowed; :class:`~quadguard.errors.InfeasibleScenarioError` for t = 0.
+    """
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"{source}: expected a table at the top level, got {_describe_input(data)}")
+    try:
+        table = ScenarioTable.model_validate(dict(data))
+    except ValidationError as exc:
+        # an unknown key first: a typo also makes the intended key "missing"
+        errors = sorted(exc.errors(), key=lambda e: {"extra_forbidden": 0, "missing": 2}.get(e["type"], 1))
+        more = f" ({len(errors) - 1} more problem(s) after this one)" if len(errors) > 1 else ""
+        raise ScenarioError(_single_line(f"{source}: {_one_line(errors[0])}{more}")) from None
+    fns = _compile_fields(table, source)
+    try:
+        sc = _to_scenario(table, fns, default_name)
+    except (ValueError, TypeError) as exc:  # a core __check_init__
+        raise ScenarioError(_single_line(f"{source}: {exc}")) from None
+    _check_finite_at_start(sc, source)
+    if check:
+        feas = feasibility(sc)
+        problems = _feasibility_problems(feas)
+        if problems:
+            raise InfeasibleScenarioError(_single_line(f"{source}: infeasible at t = 0: " + "; ".join(problems)))
+        for w in feas.warnings:
+            warnings.warn(f"{source}: {w}", ScenarioWarning, stacklevel=3)
+    return sc, table.sweep
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    source = str(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError(f"{source}: no such scenario file") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{source}: is a folder, not a scenario file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{source}: cannot read the file ({exc.strerror})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{source}: file is larger than {MAX_FILE_BYTES} bytes; allowed: scenario files up to 1 MB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{source}: not UTF-8 text (byte {exc.start}); allowed: a UTF-8 TOML file") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(_single_line(f"{source}: not valid TOML: {exc}")) from None
+    except (RecursionError, MemoryError):
+        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
+
+
+class ScenarioFile(NamedTuple):
+    """What :func:`load_scenario_file` returns."""
+
+    scenario: Scenario
+    sweep: dict[str, str] | None  # the raw [sweep] table, PATH -> distribution text
+
+
+def load_scenario_file(path: str | Path, *, check: bool = True) -> ScenarioFile:
+    """Read, validate and build a scenario file, with its optional ``[sweep]`` table.
+
+    The ``[sweep]`` table is returned flattened to ``{"plant.m": "uniform(3, 5)"}``
+    (nested TOML tables become dotted paths); its strings are not interpreted here.
+
+    Raises:
+        ScenarioError: one line, ``FILE: field a.b.c: what is wrong; allowed: ...``.
+    """
+    path = Path(path)
+    data = _read_toml(path)
+    sc, sweep = build_scenario(data, str(path), check=check, default_name=path.stem)
+    return ScenarioFile(sc, sweep)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A scenario file as a :class:`Scenario`, feasible at t = 0 (else a
+    :class:`~quadguard.errors.ScenarioError`)."""
+    return load_scenario_file(path).scenario
+
+
+# --- writing a Scenario as TOML ---------------------------------------------------
+
+
+def _toml_str(s: str) -> str:
+    out = ['"']
+    for ch in s:
+        if ch == '"':
+            out.append('\\"')
+        elif ch == "\\":
+            out.append("\\\\")
+        elif ch == "\n":
+            out.append("\\n")
+        elif ch == "\t":
+            out.append("\\t")
+        elif ch == "\r":
+            out.append("\\r")
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    out.append('"')
+    return "".join(out)
+
+
+def _toml_float(x, what: str) -> str:
+    arr = np.asarray(x)
+    if arr.shape != ():
+        raise ScenarioError(f"cannot write {what}: expected a scalar, got shape {arr.shape} (a batched scenario?)")
+    v = float(arr)
+    if not math.isfinite(v):
+        raise ScenarioError(f"cannot write {what}: {v} is not finite")
+    return repr(v)
+
+
+def _toml_vec(x, what: str, shape: tuple[int, ...]) -> str:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != shape and not (len(shape) == 2 and shape[0] < 0 and arr.ndim == 2 and arr.shape[1] == shape[1]):
+        raise ScenarioError(f"cannot write {what}: expected shape {shape}, got {arr.shape} (a batched scenario?)")
+    if arr.ndim == 1:
+        return "[" + ", ".join(_toml_float(v, what) for v in arr) + "]"
+    return "[" + ", ".join(_toml_vec(row, what, row.shape) for row in arr) + "]"
+
+
+def _toml_strs(texts) -> str:
+    return "[" + ", ".join(_toml_str(t) for t in texts) + "]"
+
+
+def _coef(x) -> str:
+    return repr(float(np.asarray(x)))
+
+
+def _plus(terms: list[str]) -> str:
+    """Join signed terms ``["0.3", "-0.15/(d_a + 1)"]`` as ``0.3 - 0.15/(d_a + 1)``."""
+    out = terms[0] if terms else "0"
+    for t in terms[1:]:
+        out += f" - {t[1:]}" if t.startswith("-") else f" + {t}"
+    return out
+
+
+def _builtin_sources() -> dict[Any, tuple[str, ...]]:
+    """Expression text of the built-in scenarios' Python mission functions."""
+    from quadguard import scenarios
+
+    return {
+        scenarios.paper_p_d: (
+            "0.25*s + 0.85/d_a + 0.6",
+            "3.5*sin(0.2*s) + 0.85/d_a + 0.6",
+            "-0.4*s + 1.15/d_a + 2.5",
+        ),
+        scenarios.paper_v_d: ("1.5 - exp(-0.5*s) + 2.0/d_a",),
+        scenarios.paper_Omega_a: ("2.0 - exp(-0.1*s)",),
+        scenarios.paper_Omega_H: ("7.1*exp(-0.13*s) - 4.5/d_a + 1.0",),
+        scenarios.zero_yaw: ("0",),
+    }
+
+
+def _sources(fn, what: str, n: int) -> tuple[str, ...]:
+    """The expression text of a scenario function, one string per component."""
+    if isinstance(fn, Expression):
+        out: tuple[str, ...] = (fn.source,)
+    elif isinstance(fn, VectorExpression):
+        out = fn.sources
+    elif isinstance(fn, ExpressionAttackerLaw):
+        out = fn.v_a.sources
+    elif isinstance(fn, CosineDisturbance):
+        amp = np.asarray(fn.amplitude, dtype=np.float64)
+        freq = np.asarray(fn.frequency, dtype=np.float64)
+        if amp.shape != (3,) or freq.shape != (3,):
+            raise ScenarioError(f"cannot write {what}: amplitude and frequency must be 3-vectors")
+        out = tuple("0" if a == 0 else f"{_coef(a)}*cos({_coef(w)}*t)" for a, w in zip(amp, freq))
+    elif isinstance(fn, ZeroDisturbance):
+        out = ("0", "0", "0")
+    elif isinstance(fn, PaperAttackerLaw):
+        c, a, b = (np.broadcast_to(np.asarray(v, dtype=np.float64), (3,)) for v in (fn.c, fn.a, fn.b))
+        w = _coef(fn.frequency)
+        comps = []
+        for i in range(3):
+            terms = [_coef(c[i])]
+            if a[i] != 0:
+                terms.append(f"{_coef(a[i])}*sin({w}*d_a)")
+            if b[i] != 0:
+                terms.append(f"{_coef(b[i])}*cos({w}*d_a)")
+            if i == 2 and float(np.asarray(fn.k_z)) != 0:
+                terms.append(f"{_coef(fn.k_z)}/(d_a + 1.0)")
+            comps.append(_plus(terms))
+        out = tuple(comps)
+    elif isinstance(fn, PursuitAttackerLaw):
+        k = _coef(fn.speed)
+        norm = "sqrt(Z_x**2 + Z_y**2 + Z_z**2 + 1e-12)"
+        out = tuple(f"{k}*{z}/{norm}" for z in ("Z_x", "Z_y", "Z_z"))
+    else:
+        known = _builtin_sources()
+        try:
+            out = known[fn]
+        except (KeyError, TypeError):
+            raise ScenarioError(
+                f"cannot write {what} as a scenario file: it is a Python function, not an expression; "
+                "build it with quadguard.expr.compile_expression / compile_vector to save it"
+            ) from None
+    if len(out) != n:
+        raise ScenarioError(f"cannot write {what}: expected {n} component(s), got {len(out)}")
+    return out
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """The scenario as scenario-file text (TOML); :func:`load_scenario` reads it back
+    to the same scenario. Floats are written with ``repr`` (exact).
+
+    Raises:
+        ScenarioError: a function of the scenario has no expression text (a plain
+            Python function), or the scenario is batched.
+    """
+    sc = scenario
+    mi, pl, at, de, ic, so = sc.mission, sc.plant, sc.attacker, sc.design, sc.initial, sc.solver
+    f = _toml_float
+    L: list[str] = [
+        "# quadguard scenario file; format: docs/scenario-files.md",
+        "# Functions are expressions (quadguard.expr); frame: z points down.",
+        f"name = {_toml_str(sc.name)}",
+        f"description = {_toml_str(sc.description)}",
+        f"duration = {f(sc.duration, 'duration')}  # horizon, s",
+        "",
+    ]
+    params = expression_params(sc)
+    if params:
+        L.append("[params]  # named constants the expressions use")
+        L += [f"{k} = {f(v, 'params.' + k)}" for k, v in sorted(params.items())]
+        L.append("")
+    L += [
+        "[mission]  # known to the controller",
+        f"p_d = {_toml_strs(_sources(mi.p_d, 'mission.p_d', 3))}  # desired path p_d(s, d_a), m",
+        f"v_d = {_toml_str(_sources(mi.v_d, 'mission.v_d', 1)[0])}  # desired path speed v_d(s, d_a)",
+        f"Omega_a = {_toml_str(_sources(mi.Omega_a, 'mission.Omega_a', 1)[0])}  # safety bound: d_a > Omega_a(s)",
+        f"Omega_H = {_toml_str(_sources(mi.Omega_H, 'mission.Omega_H', 1)[0])}  # performance bound: d_e < Omega_H(s, d_a)",
+        f"psi_d = {_toml_str(_sources(mi.psi_d, 'mission.psi_d', 1)[0])}  # desired yaw psi_d(t), rad",
+        f"eps = {f(mi.eps, 'mission.eps')}  # lower bound: d_e > eps, m",
+        "",
+        "[plant]  # the true vehicle; J, N1, N2 unknown to the controller",
+        f"m = {f(pl.m, 'plant.m')}  # kg",
+        f"J = {_toml_vec(pl.J, 'plant.J', (3, 3))}  # kg m^2",
+        f"g = {f(pl.g, 'plant.g')}  # m/s^2",
+        f"N1 = {_toml_strs(_sources(pl.N1, 'plant.N1', 3))}  # force disturbance N_1(t), N",
+        f"N2 = {_toml_strs(_sources(pl.N2, 'plant.N2', 3))}  # torque disturbance N_2(t), N m",
+        "",
+        "[attacker]  # p_a' = v_a(Z_a), Z_a = p - p_a = (Z_x, Z_y, Z_z), d_a = |Z_a|; unknown to the controller",
+        f"v_a = {_toml_strs(_sources(at.law, 'attacker.v_a', 3))}",
+        f"p_a0 = {_toml_vec(at.p_a0, 'attacker.p_a0', (3,))}  # m",
+        "",
+        "[design]",
+        f"eps_r = {f(de.eps_r, 'design.eps_r')}  # epsilon of Lemma 2.1 in the robust terms",
+        "",
+        "[design.position]  # eqs 18, 24, 27, 29-31",
+    ]
+    for name in PositionGainsTable.model_fields:
+        L.append(f"{name} = {f(getattr(de.position, name), 'design.position.' + name)}")
+    L += ["", "[design.attitude]  # eqs 40-43, 60"]
+    for name in AttitudeGainsTable.model_fields:
+        L.append(f"{name} = {f(getattr(de.attitude, name), 'design.attitude.' + name)}")
+    L += [
+        "",
+        "[design.rbf]  # b_k(Z_a) = exp(-|Z_a - nu_k|^2 / zeta_k^2)",
+        f"nu = {_toml_vec(de.rbf.nu, 'design.rbf.nu', (-1, 3))}",
+        f"zeta = {_toml_vec(de.rbf.zeta, 'design.rbf.zeta', (de.rbf.n,))}",
+        "",
+        "[initial]",
+        f"p0 = {_toml_vec(ic.p0, 'initial.p0', (3,))}",
+        f"v0 = {_toml_vec(ic.v0, 'initial.v0', (3,))}",
+        f"Theta0 = {_toml_vec(ic.Theta0, 'initial.Theta0', (3,))}  # roll, pitch, yaw, rad",
+        f"omega0 = {_toml_vec(ic.omega0, 'initial.omega0', (3,))}",
+        f"s0 = {f(ic.s0, 'initial.s0')}",
+    ]
+    if ic.sdot0 is not None:
+        L.append(f"sdot0 = {f(ic.sdot0, 'initial.sdot0')}")
+    else:
+        L.append("# sdot0 omitted: sdot(0) = v_d(s0, d_a(0))")
+    if ic.W_hat0 is not None:
+        L.append(f"W_hat0 = {_toml_vec(ic.W_hat0, 'initial.W_hat0', (de.rbf.n, 3))}")
+    else:
+        L.append("# W_hat0 omitted: zeros")
+    for name in ("delta_hat0", "mu_m_hat0", "mu_J_hat0", "rho_J_hat0"):
+        L.append(f"{name} = {f(getattr(ic, name), 'initial.' + name)}")
+    L += [
+        "",
+        "[solver]",
+        f"solver = {_toml_str(so.solver)}",
+        f"rtol = {f(so.rtol, 'solver.rtol')}",
+        f"atol = {f(so.atol, 'solver.atol')}",
+        f"dt0 = {f(so.dt0, 'solver.dt0')}",
+        f"max_steps = {int(so.max_steps)}",
+        f"dtmin = {f(so.dtmin, 'solver.dtmin')}",
+        f"save_dt = {f(so.save_dt, 'solver.save_dt')}",
+    ]
+    for i, c in enumerate(sc.obstacles):
+        w = f"obstacles[{i}]"
+        L += [
+            "",
+            "[[obstacles]]  # vertical cylinder: drawn, reported as clearance",
+            f"centre = {_toml_vec(c.centre, w + '.centre', (2,))}",
+            f"radius = {f(c.radius, w + '.radius')}",
+            f"z_min = {f(c.z_min, w + '.z_min')}",
+            f"z_max = {f(c.z_max, w + '.z_max')}",
+        ]
+    return "\n".join(L) + "\n"
+
+
+# --- the CLI ----------------------------------------------------------------------
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def feasibility_report(feas: Feasibility) -> list[str]:
+    """The t = 0 figures as text lines (``quadguard scenario check``)."""
+
+    def mark(ok: bool) -> str:
+        return "ok" if ok else "VIOLATED"
+
+    sine_state = (
+        "FAILS" if feas.avoidability_sine < AVOIDABILITY_FAIL else ("nearly fails" if feas.avoidability_sine < 0.05 else "ok")
+    )
+    return [
+        f"  safety       d_a = {_fmt(feas.d_a)} m > Omega_a = {_fmt(feas.Omega_a)} m"
+        f"   (margin {_fmt(feas.d_a - feas.Omega_a)})   {mark(feas.d_a > feas.Omega_a)}",
+        f"  performance  eps = {_fmt(feas.eps)} m < d_e = {_fmt(feas.d_e)} m < Omega_H = {_fmt(feas.Omega_H)} m"
+        f"   (margins {_fmt(feas.d_e - feas.eps)}, {_fmt(feas.Omega_H - feas.d_e)})"
+        f"   {mark(feas.eps < feas.d_e < feas.Omega_H)}",
+        f"  barrier      Omega_H = {_fmt(feas.Omega_H)} m > 2 eps = {_fmt(2 * feas.eps)} m"
+        f"   {mark(feas.Omega_H > 2 * feas.eps)}",
+        f"  Assumption 2.1  |sin angle(E_a, E_d)| = {feas.avoidability_sine:.3g}   {sine_state}",
+    ]
+
+
+def _cmd_check(args) -> int:
+    path = Path(args.file)
+    sc, sweep = load_scenario_file(path, check=False)
+    feas = feasibility(sc)
+    print(f"{path}: scenario '{sc.name}', horizon {sc.duration:g} s" + (f", sweep over {len(sweep)} path(s)" if sweep else ""))
+    print("t = 0 feasibility:")
+    for line in feasibility_report(feas):
+        print(line)
+    problems = _feasibility_problems(feas)
+    if problems:
+        raise InfeasibleScenarioError(_single_line(f"{path}: infeasible at t = 0: " + "; ".join(problems)))
+    for w in feas.warnings:
+        print(f"warning: {w}")
+    print("valid")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from quadguard import scenarios
+
+    sc = scenarios.load(args.scenario)
+    sys.stdout.write(dump_scenario(sc))
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register ``quadguard scenario check FILE`` and ``quadguard scenario show NAME|FILE``."""
+    p = subparsers.add_parser("scenario", help="check or print scenario files")
+    sub = p.add_subparsers(dest="scenario_command", required=True)
+    c = sub.add_parser("check", help="validate a scenario file and print its t = 0 feasibility figures (exit 0 or 2)")
+    c.add_argument("file", help="scenario file (.toml)")
+    c.set_defaults(func=_cmd_check)
+    s = sub.add_parser("show", help="print a scenario (built-in name or file) as scenario-file text")
+    s.add_argument("scenario", help="built-in name (e.g. paper) or scenario file")
+    s.set_defaults(func=_cmd_show)
+
+
+__all__ = [
+    "FIELD_VARIABLES",
+    "ScenarioFile",
+    "ScenarioWarning",
+    "add_parser",
+    "build_scenario",
+    "dump_scenario",
+    "feasibility_report",
+    "load_scenario",
+    "load_scenario_file",
+]
