@@ -117,7 +117,11 @@ def test_early_stop_is_marked(result, tmp_path):
 
     # a solver stop without a violated constraint is labelled by its status
     stalled = _truncate(result, 2, status="step_size_collapsed", constraint=None)
-    assert plots.stop_reason(stalled) == "stopped: step size collapsed"
+    margins = {k: float(stalled.signals[f"margin_{k}"][-1]) for k in ("safety", "upper", "lower", "bound")}
+    closest = {"safety": "safety", "upper": "upper bound", "lower": "lower bound"}.get(min(margins, key=margins.get))
+    assert plots.stop_reason(stalled).startswith("stopped: step size collapsed near ")
+    if closest is not None:
+        assert plots.stop_reason(stalled) == f"stopped: step size collapsed near {closest}"
     plots.plot_run(stalled, tmp_path / "stalled")
     assert plots.stop_reason(result) == ""
     assert not plots.plot_safety(result).axes[0].texts
@@ -172,8 +176,9 @@ def test_comparison_figures(result):
     ax = fig.axes[0]
     # d_a and Omega_a(s) for each run, in the run's colour
     assert len([ln for ln in ax.get_lines() if len(ln.get_xdata()) > 1 and ln.get_linestyle() != "-."]) == 4
-    labels = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert any("M1 (stopped) stopped" in s for s in labels)
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels[:2] == ["M1", "M1 (stopped)"]
+    assert [t.get_text() for t in ax.texts] == [f"M1 (stopped) stopped: upper bound violated at {early.t[-1]:.2f} s"]
 
     overlay = plots.plot_trajectory_overlay(runs)
     ax3, ax2 = overlay.axes

@@ -31,7 +31,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-import tempfile
+import secrets
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
@@ -349,8 +349,11 @@ def _mark_violations(ax: Axes, result: SimulationResult, names: Sequence[str] = 
     return patches
 
 
-def stop_reason(result: SimulationResult) -> str:
-    """A short label for how a run ended early (``""`` for a completed run)."""
+def stop_reason(result: SimulationResult, detail: bool = True) -> str:
+    """A short label for how a run ended early (``""`` for a completed run).
+
+    With ``detail``, a solver stop names the constraint whose margin was smallest.
+    """
     if result.status == "completed":
         return ""
     if result.violation is not None:
@@ -360,14 +363,21 @@ def stop_reason(result: SimulationResult) -> str:
             reason += " violated"
     else:
         reason = _SHORT_STATUS.get(result.status, result.status.replace("_", " "))
+        if detail and result.status == "step_size_collapsed":  # the constraint it was closest to
+            last = {k: float(result.signals[f"margin_{k}"][-1]) for k in MARGIN_NAMES
+                    if f"margin_{k}" in result.signals}
+            last = {k: v for k, v in last.items() if math.isfinite(v)}
+            if last:
+                reason += f" near {_SHORT_CONSTRAINT[min(last, key=last.get)]}"
     return f"stopped: {reason}"
 
 
 def _mark_stop(ax: Axes, result: SimulationResult, colour: str | None = None, text: str | None = None,
-               label: bool = True) -> None:
+               label: bool = True, level: int = 0, ha: str = "right") -> None:
     """A vertical line at the end time of a run that ended early; with ``label``, the
     reason is written just above the top spine, ending at the line (outside the data,
-    so that it hides nothing)."""
+    so that it hides nothing); ``level`` stacks the labels of several runs, ``ha="left"``
+    starts the label at the line (for a line in the left half of the axes)."""
     if result.status == "completed":
         return
     t_end = float(_times(result)[-1])
@@ -375,8 +385,8 @@ def _mark_stop(ax: Axes, result: SimulationResult, colour: str | None = None, te
     ax.axvline(t_end, color=colour, ls="-.", lw=0.9, zorder=4)
     if label:
         trans = blended_transform_factory(ax.transData, ax.transAxes)
-        ax.text(t_end, 1.015, f"{text or stop_reason(result)} at {t_end:.2f} s", transform=trans,
-                ha="right", va="bottom", fontsize=6.5, color=colour)
+        ax.text(t_end, 1.015 + 0.075 * level, f"{text or stop_reason(result)} at {t_end:.2f} s", transform=trans,
+                ha=ha, va="bottom", fontsize=6.5, color=colour)
 
 
 def _time_limits(ax: Axes, results: Sequence[SimulationResult]) -> None:
@@ -455,25 +465,37 @@ def plot_safety_comparison(results: Mapping[str, SimulationResult], ax: Axes | N
         The new Figure, or ``ax``.
     """
     _check_results(results)
-    ax, fig = _axes_or_new(ax, height=2.5)
-    series = []
+    ax, fig = _axes_or_new(ax, height=2.9)
+    series, handles, n_stops = [], [], 0
+    t_first = min(float(_times(r)[0]) for r in results.values())
+    t_last = max(float(_times(r)[-1]) for r in results.values())
     for i, (name, res) in enumerate(results.items()):
         colour = RUN_COLOURS[i % len(RUN_COLOURS)]
         t = _times(res)
         d_a, Om = _signal(res, "d_a"), _signal(res, "Omega_a")
-        ax.plot(t, d_a, color=colour, label=rf"$d_\mathrm{{a}}$, {name}")
-        ax.plot(t, Om, color=colour, ls="--", lw=0.9, label=rf"$\Omega_\mathrm{{a}}(s)$, {name}")
+        (line,) = ax.plot(t, d_a, color=colour, label=name)
+        handles.append(line)
+        ax.plot(t, Om, color=colour, ls="--", lw=0.9)
         series += [(t, d_a, colour, rf"$d_\mathrm{{a}}$ ({name})", "m"), (t, Om, colour, r"$\Omega_\mathrm{a}$", "m")]
-        _mark_violations(ax, res, names=("safety",), who=name)
-        _mark_stop(ax, res, colour=colour, label=False)
-        if res.status != "completed":  # several runs may stop: name each in the legend
-            ax.plot([], [], color=colour, ls="-.", lw=0.9,
-                    label=f"{name} {stop_reason(res)} at {float(_times(res)[-1]):.2f} s")
+        handles += _mark_violations(ax, res, names=("safety",), who=name)[:1]
+        if res.status != "completed":  # several runs may stop: stack their labels
+            t_end = float(t[-1])
+            _mark_stop(ax, res, colour=colour, text=f"{name} {stop_reason(res, detail=False)}", level=n_stops,
+                       ha="left" if t_end - t_first < 0.5 * (t_last - t_first) else "right")
+            n_stops += 1
+    handles += [
+        Line2D([], [], color="0.2", label=r"$d_\mathrm{a}$ (solid)"),
+        Line2D([], [], color="0.2", ls="--", lw=0.9, label=r"$\Omega_\mathrm{a}(s)$ of that run (dashed)"),
+    ]
     _apply_view(ax, series)
     _time_limits(ax, list(results.values()))
     ax.set_xlabel(_TIME_LABEL)
     ax.set_ylabel(r"distance $d_\mathrm{a}$ (m)")
-    ax.legend(loc="best")
+    handles += [h for h in ax.get_legend_handles_labels()[0] if "off scale" in h.get_label()]
+    if fig is not None:  # below the axes: with several runs a legend inside hides curves
+        fig.legend(handles=handles, loc="outside lower center", ncol=2)
+    else:
+        ax.legend(handles=handles, loc="best")
     return fig if fig is not None else ax
 
 
@@ -834,7 +856,7 @@ def plot_thrust(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
     mg = float(plant.m) * float(plant.g)
     ax.plot(t, F, color=COLOURS["vehicle"], label=r"$F$")
     ax.axhline(mg, color=COLOURS["desired"], ls="--", lw=0.9, label=rf"$mg$ = {mg:.2f} N (hover)")
-    _finish_time_axes(ax, result, [(t, F, COLOURS["vehicle"], r"$F$", "N"), (t, np.array([mg]), COLOURS["desired"], "", "N")],
+    _finish_time_axes(ax, result, [(t, F, COLOURS["vehicle"], r"$F$", "N"), (t, np.full_like(t, mg), COLOURS["desired"], r"$mg$", "N")],
                       r"thrust $F$ (N)")
     return fig if fig is not None else ax
 
@@ -901,9 +923,10 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = DPI) -> Path:
     """Write ``fig`` as a PNG atomically (a temporary file renamed into place)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".png", dir=path.parent)
+    # a plain open (not mkstemp, which makes the file 0600) so the PNG gets the umask's mode
+    tmp = path.with_name(f".{path.stem}-{os.getpid()}-{secrets.token_hex(4)}.png")
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with open(tmp, "xb") as fh:
             with matplotlib.rc_context(dict(STYLE)):
                 fig.savefig(fh, format="png", dpi=dpi, facecolor="white")
         os.replace(tmp, path)
