@@ -106,10 +106,13 @@ class AttitudeLoop(eqx.Module):
         command_filter: natural frequency ``w`` (rad/s) of the command filter on
             ``Theta_d`` (deviation D2), or ``None`` for the law as printed.
         rho_projection: keep ``rhohat_J >= 0`` by projection (deviation D3).
+        eps_tau: the Lemma 2.1 constant used in (40), (41), (43), or ``None`` to use
+            the design's ``eps_r`` as printed (deviation D4).
     """
 
     command_filter: float | None = eqx.field(static=True, default=20.0)
     rho_projection: bool = eqx.field(static=True, default=True)
+    eps_tau: float | None = eqx.field(static=True, default=None)
 
     def init(self, Theta_d0: Vec3, rho_J_hat0: Scalar, mu_J_hat0: Scalar) -> AttitudeState:
         return AttitudeState(
@@ -167,6 +170,8 @@ class AttitudeLoop(eqx.Module):
             )
 
         z_omega = Thetadot - alpha
+        if self.eps_tau is not None:
+            eps_r = jnp.asarray(self.eps_tau)
         eps2 = eps_r**2
         zXi_sq = (z_omega @ z_omega) * Xi**2
         # (41)

@@ -1,0 +1,123 @@
+"""The composite barrier (eqs 14-16): values, gradients against the hand-derived (16)
+(with its two typos corrected), and the time derivative along a motion."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadguard import barrier, scenarios
+
+mission = scenarios.paper_mission()
+EPS = float(mission.eps)
+
+
+def sample_point(seed):
+    r = np.random.default_rng(seed)
+    s = r.uniform(0.0, 12.0)
+    p_a = jnp.asarray(r.normal(size=3) * 4.0 + np.array([2.0, 1.0, -3.0]))
+    # choose p at a target d_e in (eps, Omega_H) and d_a comfortably > Omega_a
+    for _ in range(1000):
+        p = jnp.asarray(r.normal(size=3) * 2.0)
+        geo = barrier.geometry(mission, s, p, p_a)
+        d_e_target = r.uniform(1.2 * EPS, 0.8 * float(geo.Omega_H))
+        direction = p - geo.p_d
+        p = geo.p_d + direction / jnp.linalg.norm(direction) * d_e_target
+        geo = barrier.geometry(mission, s, p, p_a)
+        m = barrier.margins(geo, mission.eps)
+        if all(float(v) > 0.05 for v in m.values()):
+            return jnp.asarray(s), p, p_a
+    raise RuntimeError("no feasible sample")
+
+
+def hand_gradients(s, p, p_a):
+    """Eq (16) written out by hand for the Section VI functions, reading d eta_a where
+    the print has d eta_e in the last terms of g_s and G_1."""
+    E_a = p - p_a
+    d_a = jnp.linalg.norm(E_a)
+    p_d = mission.p_d(s, d_a)
+    E_d = p - p_d
+    d_e = jnp.linalg.norm(E_d)
+    Om_H2 = mission.Omega_H(s, d_a) - 2 * EPS
+    d_e2 = d_e - 2 * EPS
+    eta_e = Om_H2 * d_e2 / ((Om_H2 - d_e2) * (EPS + d_e2))
+    eta_a = 1.0 / (d_a - mission.Omega_a(s))
+    deta_dOm = -(d_e2**2) / ((Om_H2 - d_e2) ** 2 * (EPS + d_e2))
+    deta_dde2 = Om_H2 * (Om_H2 * EPS + d_e2**2) / ((Om_H2 - d_e2) ** 2 * (EPS + d_e2) ** 2)
+    deta_a_dda = -(eta_a**2)
+    deta_a_dOma = eta_a**2
+    dOmH_ds = -0.13 * 7.1 * jnp.exp(-0.13 * s)
+    dOmH_dda = 4.5 / d_a**2
+    dpd_ds = jnp.array([0.25, 3.5 * 0.2 * jnp.cos(0.2 * s), -0.4])
+    dpd_dda = -jnp.array([0.85, 0.85, 1.15]) / d_a**2
+    dOma_ds = 0.1 * jnp.exp(-0.1 * s)
+    g_s = (
+        eta_e * deta_dOm * dOmH_ds
+        - eta_e * deta_dde2 / d_e * (E_d @ dpd_ds)
+        + eta_a * deta_a_dOma * dOma_ds
+    )
+    G_1 = (
+        eta_e * deta_dOm * dOmH_dda - eta_e * deta_dde2 / d_e * (E_d @ dpd_dda) + eta_a * deta_a_dda
+    ) / d_a * E_a
+    G_2 = G_1 + eta_e * deta_dde2 / d_e * E_d
+    return g_s, G_1, G_2
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_autodiff_gradients_equal_eq16(seed):
+    s, p, p_a = sample_point(seed)
+    bg = barrier.barrier_gradients(mission, s, p, p_a)
+    g_s, G_1, G_2 = hand_gradients(s, p, p_a)
+    assert float(bg.g_s) == pytest.approx(float(g_s), rel=1e-10, abs=1e-12)
+    np.testing.assert_allclose(bg.G_1, G_1, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(bg.G_2, G_2, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_Vp_time_derivative_along_a_motion(seed):
+    """d/dt V_p(s(t), p(t), p_a(t)) = g_s sdot + G_2^T pdot - G_1^T pdot_a (eq 16),
+    checked against a central finite difference along a curved motion."""
+    s0, p0, pa0 = sample_point(seed)
+    r = np.random.default_rng(100 + seed)
+    ds, dp, dpa = 0.8, jnp.asarray(r.normal(size=3) * 0.3), jnp.asarray(r.normal(size=3) * 0.5)
+    curv = jnp.asarray(r.normal(size=3) * 0.2)
+
+    def motion(t):
+        return s0 + ds * t, p0 + dp * t + curv * t**2, pa0 + dpa * t
+
+    def Vp(t):
+        return barrier.composite_barrier(mission, *motion(t))
+
+    h = 1e-5
+    fd = (Vp(h) - Vp(-h)) / (2 * h)
+    bg = barrier.barrier_gradients(mission, s0, p0, pa0)
+    formula = bg.g_s * ds + bg.G_2 @ dp - bg.G_1 @ dpa
+    assert float(formula) == pytest.approx(float(fd), rel=1e-6, abs=1e-8)
+
+
+def test_eta_e_zero_at_twice_eps_and_blows_up_at_the_bounds():
+    Om = 2.0
+    assert float(barrier.eta_e(2 * EPS, Om, EPS)) == 0.0
+    assert float(barrier.eta_e(EPS * 1.000001, Om, EPS)) < -1e4
+    assert float(barrier.eta_e(Om * 0.999999, Om, EPS)) > 1e4
+    assert float(barrier.eta_a(1.0 + 1e-7, 1.0)) > 1e6
+
+
+def test_margins_signs():
+    s, p, p_a = sample_point(3)
+    geo = barrier.geometry(mission, s, p, p_a)
+    m = barrier.margins(geo, mission.eps)
+    assert float(m["safety"]) == pytest.approx(float(geo.d_a - geo.Omega_a))
+    assert float(m["upper"]) == pytest.approx(float(geo.Omega_H - geo.d_e))
+    assert float(m["lower"]) == pytest.approx(float(geo.d_e - EPS))
+
+
+def test_gradients_are_jittable_and_vmappable():
+    pts = [sample_point(k) for k in range(4)]
+    s = jnp.stack([q[0] for q in pts])
+    p = jnp.stack([q[1] for q in pts])
+    pa = jnp.stack([q[2] for q in pts])
+    batched = jax.jit(jax.vmap(lambda a, b, c: barrier.barrier_gradients(mission, a, b, c)))(s, p, pa)
+    for k in range(4):
+        single = barrier.barrier_gradients(mission, s[k], p[k], pa[k])
+        np.testing.assert_allclose(batched.G_2[k], single.G_2, rtol=1e-12)

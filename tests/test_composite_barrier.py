@@ -1,0 +1,193 @@
+"""The composite-barrier controller against the paper's Lyapunov steps.
+
+The decisive check is an exact identity: along the closed loop with a perfect thrust
+vector (F R e_z = u, so the attitude loop's lag is zero), an arbitrary true attacker
+velocity pdot_a and disturbance N_1, Steps 1-2 and the timing law give
+
+  d/dt (V_p + V_v + V_s) = -K_e eta_e^2 - K_a eta_a^2 - K_v |z_v|^2 - K_s z_s^2
+        - deltahat (r(|G_1|) + r(|H_a^T z_v|) + r(|z_s v_d,da|)) - muhat_m r(|z_v|)
+        + z_v^T N_1 / m - (pdot_a - What^T B_a)^T c          [+ D1 term]
+
+with c = G_1 - H_a^T z_v - z_s v_d,da e_a, r(x) = x^2 / sqrt(x^2 + eps_r^2), and for
+the regularised variant D1 the extra lambda^2 (G_2^T a0 - N) / (|G_2|^2 + lambda^2).
+The left side is computed by one independent forward-mode derivative of the three
+functions along the state's actual velocity, so the identity checks h_s, H_p, H_a,
+(d alpha_v / d What) What', the control law (24) and the timing law (27) at once.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadguard import barrier, scenarios
+from quadguard.attitude import robust_gain
+from quadguard.controllers import CompositeBarrier, CompositeBarrierState
+from quadguard.dynamics import E_Z, PlantState
+
+SC = scenarios.paper()
+KN = SC.knowledge
+GAINS = SC.design.position
+EPS_R = SC.design.eps_r
+M_MASS, G = float(SC.plant.m), float(SC.plant.g)
+VARIANTS = {"printed": CompositeBarrier.printed(), "default": CompositeBarrier()}
+_INIT = {}
+
+
+@eqx.filter_jit
+def _call(ctrl, plant, p_a, st):
+    return ctrl(jnp.asarray(1.0), plant, p_a, st, KN)
+
+
+def _attitude_init(controller):
+    key = controller.variant
+    if key not in _INIT:
+        _INIT[key] = controller.init(SC).attitude
+    return _INIT[key]
+
+
+def random_state(seed, controller):
+    r = np.random.default_rng(seed)
+    mission = KN.mission
+    while True:
+        s = jnp.asarray(r.uniform(0.0, 10.0))
+        p_a = jnp.asarray(r.normal(size=3) * 3.0 + np.array([3.0, 0.0, -4.0]))
+        p = jnp.asarray(r.normal(size=3) * 2.0)
+        geo = barrier.geometry(mission, s, p, p_a)
+        d = p - geo.p_d
+        p = geo.p_d + d / jnp.linalg.norm(d) * r.uniform(0.07, 0.6)
+        geo = barrier.geometry(mission, s, p, p_a)
+        if all(float(v) > 0.05 for v in barrier.margins(geo, mission.eps).values()):
+            break
+    n = SC.design.rbf.n
+    state = CompositeBarrierState(
+        s=s,
+        sdot=jnp.asarray(r.uniform(0.5, 2.5)),
+        W_hat=jnp.asarray(r.normal(size=(n, 3)) * 0.5),
+        delta_hat=jnp.asarray(r.uniform(0.0, 0.5)),
+        mu_m_hat=jnp.asarray(r.uniform(0.0, 0.5)),
+        attitude=_attitude_init(controller),
+    )
+    plant = PlantState(
+        p=p, v=jnp.asarray(r.normal(size=3)), Theta=jnp.asarray(r.normal(size=3) * 0.1), omega=jnp.zeros(3)
+    )
+    pa_dot = jnp.asarray(r.normal(size=3))  # an arbitrary true attacker velocity
+    N1 = jnp.asarray(r.normal(size=3) * 0.2)
+    return plant, p_a, state, pa_dot, N1
+
+
+def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh):
+    sf = controller.stabilising_function(KN, s, p, p_a, W, dh)
+    d_a = jnp.linalg.norm(p - p_a)
+    z_v = v - sf.alpha_v
+    z_s = sdot - KN.mission.v_d(s, d_a)
+    return sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
+
+
+@eqx.filter_jit
+def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
+    out = ctrl(jnp.asarray(1.0), plant, p_a, st, KN)
+    dst = out.state_dot
+    pddot = G * E_Z - out.u / M_MASS + N1 / M_MASS  # perfect thrust vector: F R e_z = u
+    primals = (st.s, st.sdot, plant.p, plant.v, p_a, st.W_hat, st.delta_hat)
+    tangents = (st.sdot, dst.sdot, plant.v, pddot, pa_dot, dst.W_hat, dst.delta_hat)
+    _, lhs = jax.jvp(lambda *a: lyapunov_sum(ctrl, *a), primals, tangents)
+
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
+    E_a = plant.p - p_a
+    d_a = jnp.linalg.norm(E_a)
+    v_d, (_, vd_da) = jax.value_and_grad(KN.mission.v_d, argnums=(0, 1))(st.s, d_a)
+    H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat).alpha_v)(p_a)
+    z_v = plant.v - sf.alpha_v
+    z_s = st.sdot - v_d
+    B_a = SC.design.rbf.basis(E_a)
+    Delta = pa_dot - st.W_hat.T @ B_a
+    c = sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
+    w = H_a.T @ z_v
+    rhs = (
+        -GAINS.K_e * sf.eta_e**2
+        - GAINS.K_a * sf.eta_a**2
+        - GAINS.K_v * z_v @ z_v
+        - GAINS.K_s * z_s**2
+        - st.delta_hat
+        * (robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain((z_s * vd_da) ** 2, EPS_R))
+        - st.mu_m_hat * robust_gain(z_v @ z_v, EPS_R)
+        + z_v @ N1 / M_MASS
+        - Delta @ c
+    )
+    if ctrl.regularisation > 0 or ctrl.feedforward:
+        a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d * (1.0 if ctrl.feedforward else 0.0)
+        lam2 = ctrl.regularisation**2
+        rhs = rhs + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
+    return lhs, rhs
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("seed", range(6))
+def test_step1_step2_timing_law_identity(variant, seed):
+    ctrl = VARIANTS[variant]
+    plant, p_a, st, pa_dot, N1 = random_state(seed, ctrl)
+    lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
+    scale = 1.0 + abs(float(lhs))
+    assert abs(float(lhs - rhs)) / scale < 1e-9, (float(lhs), float(rhs))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("seed", range(5))
+def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
+    """With pdot = alpha_v, sdot = v_d and the attacker moving as the network predicts,
+    V_p' = -K_e eta_e^2 - K_a eta_a^2 - deltahat r(|G_1|)   (eq 18 into 17), plus the
+    lambda^2 term of D1 for the default variant."""
+    ctrl = VARIANTS[variant]
+    plant, p_a, st, _, _ = random_state(50 + seed, ctrl)
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
+    d_a = jnp.linalg.norm(plant.p - p_a)
+    v_d = KN.mission.v_d(st.s, d_a)
+    va_hat = st.W_hat.T @ SC.design.rbf.basis(plant.p - p_a)
+    _, Vp_dot = jax.jvp(
+        lambda s, p, q: barrier.composite_barrier(KN.mission, s, p, q),
+        (st.s, plant.p, p_a),
+        (v_d, sf.alpha_v, va_hat),
+    )
+    expected = -GAINS.K_e * sf.eta_e**2 - GAINS.K_a * sf.eta_a**2 - st.delta_hat * robust_gain(sf.G_1 @ sf.G_1, EPS_R)
+    if variant == "default":
+        a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d
+        lam2 = ctrl.regularisation**2
+        expected = expected + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
+    assert float(Vp_dot) == pytest.approx(float(expected), rel=1e-9, abs=1e-11)
+
+
+def test_matrix_form_equals_kronecker_form_of_the_network_term():
+    """G_1^T What^T B_a = (B_a (x) G_1)^T vec(What^T): the paper's (G_1 (x) B_a) must
+    read (B_a (x) G_1) under w_a = vec(W_a^T) (docs/deviations.md)."""
+    r = np.random.default_rng(3)
+    W = r.normal(size=(3, 3))
+    G1, B = r.normal(size=3), r.normal(size=3)
+    vecWT = W.T.reshape(-1, order="F")  # column-stacking vec of W^T
+    assert G1 @ W.T @ B == pytest.approx(np.kron(B, G1) @ vecWT)
+    assert not np.isclose(G1 @ W.T @ B, np.kron(G1, B) @ vecWT)
+
+
+def test_adaptive_weight_law_is_eq30_in_matrix_form():
+    """What' = -n_wa B_a c^T - sigma_wa What with c = G_1 - H_a^T z_v - z_s v_d,da e_a."""
+    ctrl = CompositeBarrier()
+    plant, p_a, st, _, _ = random_state(7, ctrl)
+    out = _call(ctrl, plant, p_a, st)
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
+    E_a = plant.p - p_a
+    d_a = jnp.linalg.norm(E_a)
+    vd_da = jax.grad(KN.mission.v_d, argnums=1)(st.s, d_a)
+    H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat).alpha_v)(p_a)
+    z_v = plant.v - sf.alpha_v
+    z_s = st.sdot - KN.mission.v_d(st.s, d_a)
+    c = sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
+    B_a = SC.design.rbf.basis(E_a)
+    expected = -GAINS.n_wa * jnp.outer(B_a, c) - GAINS.sigma_wa * st.W_hat
+    np.testing.assert_allclose(out.state_dot.W_hat, expected, rtol=1e-10, atol=1e-12)
+
+
+def test_printed_and_default_variants_are_named():
+    assert CompositeBarrier.printed().variant == "printed"
+    assert CompositeBarrier().variant == "default"
+    assert CompositeBarrier(regularisation=0.5).variant == "custom"
