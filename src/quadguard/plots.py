@@ -856,8 +856,8 @@ def plot_thrust(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
     mg = float(plant.m) * float(plant.g)
     ax.plot(t, F, color=COLOURS["vehicle"], label=r"$F$")
     ax.axhline(mg, color=COLOURS["desired"], ls="--", lw=0.9, label=rf"$mg$ = {mg:.2f} N (hover)")
-    _finish_time_axes(ax, result, [(t, F, COLOURS["vehicle"], r"$F$", "N"), (t, np.full_like(t, mg), COLOURS["desired"], r"$mg$", "N")],
-                      r"thrust $F$ (N)")
+    series = [(t, F, COLOURS["vehicle"], r"$F$", "N"), (t, np.full_like(t, mg), COLOURS["desired"], r"$mg$", "N")]
+    _finish_time_axes(ax, result, series, r"thrust $F$ (N)")
     return fig if fig is not None else ax
 
 
