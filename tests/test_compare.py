@@ -40,7 +40,8 @@ def comparison(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
     sc = scenarios.paper(duration=DURATION)
     specs = parse_controllers(list(compare.DEFAULT_CONTROLLERS))
-    results, comp = compare.run_comparison(sc, specs, out, figures=True)
+    # each run's own figures are plots.plot_run's (tested there); here the comparison's
+    results, comp = compare.run_comparison(sc, specs, out, figures=True, run_figures=False)
     return out, results, comp
 
 
@@ -109,6 +110,7 @@ def test_time_in_violation_sums_the_intervals():
 def test_outputs_are_written_when_a_run_ends_early(tmp_path):
     sc = scenarios.paper(duration=DURATION, solver=SolverSettings(max_steps=40))
     results, comp = compare.run_comparison(sc, parse_controllers(["potential_field"]), tmp_path, figures=True)
+    assert (tmp_path / "potential_field" / "fig4_safety.png").is_file()
     assert comp["results"]["potential_field"]["status"] == "max_steps_reached"
     assert (tmp_path / "comparison.json").is_file() and (tmp_path / "comparison.md").is_file()
     assert "ended early" in (tmp_path / "comparison.md").read_text()
