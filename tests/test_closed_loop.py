@@ -1,0 +1,99 @@
+"""The paper's claims for its controller, checked over the closed loop of the
+default `make run` (Section VI scenario, default composite-barrier variant), and
+the documented failure of the law as printed."""
+
+import numpy as np
+import pytest
+
+import quadguard as qg
+from quadguard import metrics
+from quadguard.controllers import CompositeBarrier
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    return qg.simulate(qg.scenarios.paper(), CompositeBarrier())
+
+
+@pytest.fixture(scope="module")
+def paper_summary(paper_run):
+    return metrics.summary(paper_run)
+
+
+def test_run_completes_and_every_signal_is_finite(paper_run, paper_summary):
+    assert paper_run.status == "completed", paper_run.message
+    assert paper_run.t[-1] == pytest.approx(20.0)
+    assert paper_summary["finite"]
+
+
+def test_safety_constraint_holds_throughout(paper_run):
+    """Theorem 5.1(i): d_a > Omega_a(s) for all t."""
+    S = paper_run.signals
+    assert np.all(S["d_a"] > S["Omega_a"])
+
+
+def test_performance_constraint_holds_throughout(paper_run):
+    """Theorem 5.1(i): eps < d_e < Omega_H(s, d_a) for all t."""
+    S = paper_run.signals
+    assert np.all(S["d_e"] > S["eps"])
+    assert np.all(S["d_e"] < S["Omega_H"])
+
+
+def test_tracking_error_settles_near_twice_eps(paper_summary):
+    """Theorem 5.1(ii): d_e converges to a neighbourhood of 2 eps = 0.1 m."""
+    assert 0.05 < paper_summary["final_tracking_error"] < 0.20
+
+
+def test_path_speed_converges(paper_summary):
+    """Theorem 5.1(iii): |sdot - v_d| small at the end."""
+    assert paper_summary["final_speed_error"] < 0.05
+
+
+def test_final_thrust_near_hover(paper_summary):
+    """Fig. 8: F converges near m g."""
+    mg = paper_summary["hover_thrust"]
+    assert abs(paper_summary["final_thrust"] - mg) < 0.1 * mg
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "known shortfall of the paper's design (docs/deviations.md, 'Attitude claim'): the d_e "
+        "bounce reverses the thrust vector (u_3 < 0) until ~11.5 s, so Theta_d jumps at 10.03 s "
+        "(1.08 rad), and the 0.15 N m yaw disturbance leaves 0.12 rad against the torque law (40)"
+    ),
+)
+def test_attitude_error_small_over_second_half(paper_summary):
+    """Theorem 5.2: |Theta - Theta_d| below 0.05 rad over the second half."""
+    assert paper_summary["max_attitude_error_last_half"] < 0.05
+
+
+def test_attitude_converges_after_the_encounter_in_roll_and_pitch(paper_run):
+    """What does hold: once the d_e bounce has died out (t >= 12 s), roll and pitch
+    track Theta_d within 0.05 rad; yaw stays within 0.15 rad (the disturbance floor)."""
+    S, t = paper_run.signals, paper_run.t
+    late = t >= 12.0
+    err = np.abs(S["Theta"] - S["Theta_d"])[late]
+    assert err[:, 0].max() < 0.05 and err[:, 1].max() < 0.05
+    assert err[:, 2].max() < 0.15
+
+
+def test_summary_reports_the_solver(paper_summary):
+    solver = paper_summary["solver"]
+    assert solver["name"] == "Tsit5" and solver["num_steps"] > 0
+    assert paper_summary["violation"] is None
+
+
+def test_law_as_printed_fails_on_the_paper_scenario():
+    """The consistent reading of the printed law does not survive Section VI: the
+    attitude lag drives d_e to Omega_H near t = 3.1 s (docs/deviations.md). The run
+    ends early, keeps what it computed, and says why."""
+    r = qg.simulate(qg.scenarios.paper(duration=6.0), CompositeBarrier.printed())
+    assert r.status in {"constraint_violated", "step_size_collapsed", "non_finite"}
+    assert 2.5 < r.t[-1] < 4.0
+    assert r.t.size > 100 and np.all(np.isfinite(r.signals["p"]))
+    # what ends it is the upper performance bound
+    assert r.signals["margin_upper"][-1] < 0.01
+    assert "t = 3." in r.message
