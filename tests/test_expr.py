@@ -260,8 +260,10 @@ def test_expression_is_a_pytree_of_its_params():
     leaves = jax.tree_util.tree_leaves(f)
     assert len(leaves) == 2
     # vmap over a batch of amplitudes: the params are ordinary leaves
-    batch = eqx.tree_at(lambda e: e.params["a"], f, jnp.array([1.0, 2.0, 3.0]))
-    out = jax.vmap(lambda e: e(1.0), in_axes=(eqx.if_array(0),))(batch)
+    batch = eqx.tree_at(
+        lambda e: (e.params["a"], e.params["w"]), f, (jnp.array([1.0, 2.0, 3.0]), jnp.full(3, 0.5))
+    )
+    out = eqx.filter_vmap(lambda e: e(1.0))(batch)
     np.testing.assert_allclose(np.asarray(out), np.array([1.0, 2.0, 3.0]) * np.sin(0.5))
     # jit works with the module as an argument
     assert float(eqx.filter_jit(lambda e, t: e(t))(f, 1.0)) == pytest.approx(2 * np.sin(0.5))

@@ -321,8 +321,7 @@ class _Checker:
 
     def call(self, node: ast.Call):
         if not isinstance(node.func, ast.Name):
-            if isinstance(node.func, ast.Attribute):
-                self.fail(node.func, "attribute access ('.') not allowed")
+            self.visit(node.func)  # reports what the callee is (a lambda, an attribute, ...)
             self.fail(node, "only calls of whitelisted functions by name are allowed")
         fname = node.func.id
         if fname not in FUNCTIONS:
