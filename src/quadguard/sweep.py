@@ -1,0 +1,805 @@
+"""Monte Carlo sweeps: thousands of closed loops as one batched computation.
+
+``quadguard sweep --scenario S --controller C --n N --seed K --out DIR --vary PATH=DIST ...``
+draws ``N`` parameter sets (:mod:`quadguard.sweep_params`), integrates them in chunks
+of the jitted, vmapped closed loop (:mod:`quadguard.sweep_batch`), writes each
+finished chunk durably (:mod:`quadguard.sweep_store`) and ends with one row per run
+in ``runs.parquet``/``runs.csv`` and the aggregate ``report.json``/``report.md`` with
+figures (:mod:`quadguard.sweep_report`). See docs/sweeps.md.
+
+* **One compilation.** The chunk size is fixed for a sweep (the last chunk is padded
+  with copies of its last run, whose results are dropped), so every chunk has the
+  same shapes and reuses one compiled program; JAX's persistent compilation cache
+  (enabled by the CLI) carries it to the next process.
+* **Resumable.** Rerunning the same command computes only the missing chunks; a
+  different command on the same folder is refused.
+* **Dask.** ``--dask ADDRESS`` sends chunks to a ``dask.distributed`` scheduler;
+  each worker process compiles once and the results come back into the same store.
+
+The Python entry point is :func:`run_sweep` (and :func:`rerun` for ``--rerun I``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+import tomllib
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from quadguard.errors import QuadguardError
+
+DEFAULT_MEMORY = "2GB"
+#: the largest chunk the memory budget may choose (larger batches gain little on CPU)
+MAX_AUTO_CHUNK = 1024
+FORMAT_VERSION = 1
+
+
+class SweepError(QuadguardError):
+    """A sweep command is malformed (bad --n, --memory, --rerun, [sweep] section ...)."""
+
+
+# --- configuration -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """What defines a sweep's results (its identity in the store) plus where to find
+    the scenario.
+
+    Attributes:
+        scenario_ref: built-in scenario name or scenario file path, as given.
+        controller, variant: the controller (``quadguard.cli.make_controller``).
+        n: number of runs.
+        seed: PRNG seed of the draws.
+        vary: ``PATH=DIST`` / ``PATH*=DIST`` specs.
+        duration: horizon override, s (``None``: the scenario's).
+    """
+
+    scenario_ref: str
+    controller: str = "composite_barrier"
+    variant: str = "default"
+    n: int = 100
+    seed: int = 0
+    vary: tuple[str, ...] = ()
+    duration: float | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.n, int) and self.n >= 1):
+            raise SweepError(f"--n must be a whole number >= 1; got {self.n!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise SweepError(f"--seed must be a whole number >= 0; got {self.seed!r}")
+
+
+def _scenario_file(ref: str) -> Path | None:
+    path = Path(ref)
+    return path if path.suffix.lower() == ".toml" and path.is_file() else None
+
+
+def _scenario_text(ref: str) -> str | None:
+    path = _scenario_file(ref)
+    return path.read_text() if path is not None else None
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A sweep configuration resolved against its scenario."""
+
+    config: SweepConfig
+    scenario: Any  # the base Scenario
+    controller: Any
+    specs: tuple  # VarySpec, sorted by path
+    scenario_text: str | None
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """The fields that decide the results; a store refuses any other identity."""
+        text = self.scenario_text
+        return {
+            "format": FORMAT_VERSION,
+            "scenario": self.scenario.name,
+            "scenario_file_sha256": hashlib.sha256(text.encode()).hexdigest() if text is not None else None,
+            "duration_s": float(self.scenario.duration),
+            "controller": self.config.controller,
+            "variant": self.config.variant,
+            "n": self.config.n,
+            "seed": self.config.seed,
+            "vary": [s.text for s in self.specs],
+        }
+
+    @property
+    def identity_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.identity, sort_keys=True).encode()).hexdigest()
+
+    @property
+    def parameter_columns(self) -> list[str]:
+        return [c for s in self.specs for c in s.columns]
+
+    def payload(self) -> str:
+        """Everything a (remote) worker needs to rebuild this, as one JSON string."""
+        return json.dumps(
+            {
+                "config": dataclasses.asdict(self.config),
+                "scenario_text": self.scenario_text,
+                "hash": self.identity_hash,
+            },
+            sort_keys=True,
+        )
+
+
+def _load_scenario(ref: str, duration: float | None, text: str | None):
+    from quadguard import scenarios
+
+    local = _scenario_file(ref)
+    if text is None or (local is not None and local.read_text() == text):
+        return scenarios.load(ref, duration=duration)
+    # a remote worker without the file: rebuild it from the text the client sent
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    folder = Path(tempfile.gettempdir()) / f"quadguard-sweep-{digest}"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / Path(ref).name
+    if not path.exists():
+        from quadguard.io import atomic_write_text
+
+        atomic_write_text(path, text)
+    return scenarios.load(str(path), duration=duration)
+
+
+def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
+    """Load the scenario and controller and resolve every vary spec (errors here name
+    the bad path or distribution, before anything is compiled)."""
+    from quadguard.cli import make_controller
+    from quadguard.sweep_params import check_unique, parse_vary
+
+    if scenario_text is None:
+        scenario_text = _scenario_text(config.scenario_ref)
+    scenario = _load_scenario(config.scenario_ref, config.duration, scenario_text)
+    controller = make_controller(config.controller, config.variant)
+    specs = sorted((parse_vary(scenario, v) for v in config.vary), key=lambda s: s.path)
+    check_unique(specs)
+    return Prepared(config, scenario, controller, tuple(specs), scenario_text)
+
+
+@functools.lru_cache(maxsize=4)
+def _prepared_from_payload(payload: str) -> Prepared:
+    # Per-process cache keyed by the (hashable) JSON payload: a Dask worker process
+    # rebuilds the scenario once per sweep, not once per chunk. This and
+    # _compiled_chunk are the module's only state, a memo of pure functions.
+    data = json.loads(payload)
+    cfg = dict(data["config"])
+    cfg["vary"] = tuple(cfg["vary"])
+    prep = prepare(SweepConfig(**cfg), data["scenario_text"])
+    if prep.identity_hash != data["hash"]:
+        raise SweepError(
+            "this worker resolves the sweep differently from the client (another quadguard "
+            "version or scenario?); install the same quadguard on every worker"
+        )
+    return prep
+
+
+@functools.lru_cache(maxsize=4)
+def _compiled_chunk(payload: str, chunk_size: int):
+    """The compiled batch program of one sweep and chunk size, compiled once per
+    process (see :func:`_prepared_from_payload` on the cache)."""
+    from quadguard.sweep_batch import make_batch_fn
+    from quadguard.sweep_params import sample
+
+    prep = _prepared_from_payload(payload)
+    fn = make_batch_fn(prep.scenario, prep.controller, prep.specs)
+    index = np.zeros(chunk_size, dtype=np.int64)
+    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, index)]
+    t0 = time.perf_counter()
+    compiled = fn.lower(index, values).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def chunk_runs(c: int, chunk_size: int, n: int) -> np.ndarray:
+    return np.arange(c * chunk_size, min((c + 1) * chunk_size, n), dtype=np.int64)
+
+
+def _status_columns(metrics: dict[str, np.ndarray], scenario) -> tuple[list[str], list[str | None]]:
+    from quadguard.simulate import classify
+
+    statuses, constraints = [], []
+    for i in range(metrics["result_code"].shape[0]):
+        if not bool(metrics["feasible"][i]):
+            statuses.append("infeasible_start")
+            constraints.append(None)
+            continue
+        raw = types.SimpleNamespace(
+            result=metrics["result_code"][i],
+            t_final=metrics["t_final"][i],
+            event_mask=list(metrics["event_mask"][i]),
+        )
+        status, violation = classify(raw, scenario)
+        statuses.append(status)
+        constraints.append(violation.constraint if violation is not None else None)
+    return statuses, constraints
+
+
+def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
+    """Compute chunk ``c`` of the sweep described by ``payload`` (in this process).
+
+    Returns a dict with the chunk's ``table`` (a ``pyarrow.Table``, one row per run),
+    and ``pid``, ``compiled`` and ``compile_s`` (whether and how long this call
+    compiled) so callers can see that each process compiles once.
+    """
+    import jax
+    import pyarrow as pa
+
+    from quadguard.sweep_batch import METRICS
+    from quadguard.sweep_params import sample, value_columns
+
+    prep = _prepared_from_payload(payload)
+    hits = _compiled_chunk.cache_info().hits
+    compiled, compile_s = _compiled_chunk(payload, chunk_size)
+    compiled_now = _compiled_chunk.cache_info().hits == hits
+    runs = chunk_runs(c, chunk_size, prep.config.n)
+    if runs.size == 0:
+        raise SweepError(f"chunk {c} is past the end of a {prep.config.n}-run sweep")
+    padded = np.concatenate([runs, np.full(chunk_size - runs.size, runs[-1], dtype=np.int64)])
+    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, padded)]
+    t0 = time.perf_counter()
+    out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: runs.size], compiled(padded, values))
+    wall = time.perf_counter() - t0
+    statuses, constraints = _status_columns(out, prep.scenario)
+    cols: dict[str, Any] = {"run": runs}
+    cols.update(value_columns(list(prep.specs), [v[: runs.size] for v in values]))
+    cols["status"] = statuses
+    cols["violated_constraint"] = pa.array(constraints, type=pa.string())
+    cols["feasible"] = out["feasible"]
+    for name in METRICS:
+        cols[name] = out[name]
+    if "min_u3" in out:
+        cols["min_u3"] = out["min_u3"]
+    if "min_obstacle_clearance" in out:
+        for j in range(out["min_obstacle_clearance"].shape[1]):
+            cols[f"min_obstacle_clearance_{j}"] = out["min_obstacle_clearance"][:, j]
+    for name in ("num_steps", "num_accepted_steps", "num_rejected_steps"):
+        cols[name] = np.asarray(cols[name], dtype=np.int64)
+    return {
+        "chunk": c,
+        "table": pa.table(cols),
+        "pid": os.getpid(),
+        "compiled": compiled_now,
+        "compile_s": compile_s if compiled_now else 0.0,
+        "wall_s": wall,
+    }
+
+
+# --- memory budget -------------------------------------------------------------------
+
+_UNITS = {"": 1e6, "b": 1, "k": 1e3, "kb": 1e3, "m": 1e6, "mb": 1e6, "g": 1e9, "gb": 1e9,
+          "kib": 2**10, "mib": 2**20, "gib": 2**30}
+
+
+def parse_memory(text: str) -> int:
+    """``"2GB"`` -> bytes. Units B, KB, MB, GB (powers of 1000) or KiB, MiB, GiB; a
+    bare number is MB."""
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([A-Za-z]*)\s*", str(text))
+    if m is None or m[2].lower() not in _UNITS:
+        raise SweepError(f"cannot read --memory '{text}'; write e.g. 2GB, 512MB or 1.5GiB")
+    value = float(m[1]) * _UNITS[m[2].lower()]
+    if value < 1e6:
+        raise SweepError(f"--memory '{text}' is below 1 MB; give the budget for a chunk, e.g. 2GB")
+    return int(value)
+
+
+def bytes_per_run(prep: Prepared) -> int:
+    """Estimated device memory of one run in a batch: the saved states (diffrax's
+    buffer and a copy), the per-instant metrics, plus a fixed allowance for the
+    solver's stages and the controller's intermediates."""
+    import jax
+
+    from quadguard.simulate import initial_state
+
+    state = jax.eval_shape(lambda: initial_state(prep.scenario, prep.controller))
+    floats = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(state))
+    n_save = len(prep.scenario.save_times) + 1
+    return 8 * n_save * (3 * floats + 40) + 512 * 1024
+
+
+def chunk_size_for(prep: Prepared, memory: int) -> int:
+    """The chunk size a memory budget allows (at least 1, at most
+    ``MAX_AUTO_CHUNK`` and ``n``)."""
+    return int(max(1, min(MAX_AUTO_CHUNK, prep.config.n, memory // bytes_per_run(prep))))
+
+
+# --- running ---------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SweepOutcome:
+    """What :func:`run_sweep` did.
+
+    Attributes:
+        out: the store folder.
+        n_runs, chunk_size, n_chunks: the sweep's shape.
+        computed_chunks: chunks computed by this call (the others were on disk).
+        compile_events: ``(pid, seconds)`` for every chunk whose computation
+            compiled the batch program (each process should appear at most once).
+        wall_s: wall time of this call, s.
+        report: the content of report.json.
+    """
+
+    out: Path
+    n_runs: int
+    chunk_size: int
+    n_chunks: int
+    computed_chunks: list[int]
+    compile_events: list[tuple[int, float]]
+    wall_s: float
+    report: dict[str, Any] | None
+
+
+class _Progress:
+    """Runs done, runs/s and ETA on stderr (rich), or nothing."""
+
+    def __init__(self, total: int, done: int, quiet: bool):
+        self.quiet = quiet
+        if quiet:
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.t0 = time.perf_counter()
+        self.start_done = done
+        self.bar = Progress(
+            TextColumn("[bold]sweep[/]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("runs"),
+            TextColumn("{task.fields[rate]}"),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=False,
+        )
+        self.bar.start()
+        self.task = self.bar.add_task("sweep", total=total, completed=done, rate="- runs/s")
+
+    def note(self, text: str) -> None:
+        if not self.quiet:
+            self.bar.console.print(text)
+
+    def advance(self, k: int) -> None:
+        if self.quiet:
+            return
+        task = self.bar.tasks[0]
+        new = task.completed + k
+        rate = (new - self.start_done) / max(time.perf_counter() - self.t0, 1e-9)
+        self.bar.update(self.task, completed=new, rate=f"{rate:.2f} runs/s")
+
+    def close(self) -> None:
+        if not self.quiet:
+            self.bar.stop()
+
+
+def compute_chunk_on_worker(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
+    """:func:`compute_chunk` as a Dask task: also turns on JAX's persistent
+    compilation cache in the worker process (``$QUADGUARD_CACHE_DIR``)."""
+    from quadguard.cli import enable_compilation_cache
+
+    enable_compilation_cache()
+    return compute_chunk(payload, c, chunk_size)
+
+
+def _dask_submit(address, payload: str, chunks: list[int], chunk_size: int, tag: str):
+    """Yield chunk results from a Dask cluster as they finish."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - dask is in the sweep extra
+        raise SweepError("--dask needs dask.distributed: pip install 'quadguard[sweep]'") from None
+    try:
+        client = address if not isinstance(address, str) else Client(address, timeout="20s")
+    except OSError as exc:
+        raise SweepError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    own = isinstance(address, str)
+    try:
+        futures = [
+            client.submit(compute_chunk_on_worker, payload, c, chunk_size, key=f"quadguard-sweep-{tag}-{c}", pure=False)
+            for c in chunks
+        ]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        if own:
+            client.close()
+
+
+def run_sweep(
+    config: SweepConfig,
+    out: Path,
+    *,
+    memory: int | str = DEFAULT_MEMORY,
+    chunk_size: int | None = None,
+    dask: Any = None,
+    figures: bool = True,
+    quiet: bool = True,
+    max_chunks: int | None = None,
+) -> SweepOutcome:
+    """Run (or resume) a sweep into the store ``out``.
+
+    Args:
+        config: the sweep.
+        out: store folder (created; an existing folder must hold the same sweep).
+        memory: memory budget of one chunk (bytes or text like ``"2GB"``); sets the
+            chunk size of a new store unless ``chunk_size`` is given. A resumed store
+            keeps its chunk size.
+        chunk_size: runs per chunk (overrides ``memory``).
+        dask: a scheduler address (``"tcp://host:8786"``) or a
+            ``dask.distributed.Client``; ``None`` computes in this process.
+        figures: write the figures (costs a full re-simulation of the worst runs).
+        quiet: no progress bar.
+        max_chunks: stop after computing this many chunks (for tests and for
+            spreading a sweep over several sessions); the report is written only
+            once every chunk exists.
+
+    Returns:
+        A :class:`SweepOutcome`.
+    """
+    from quadguard.sweep_store import Store
+
+    t_start = time.perf_counter()
+    prep = prepare(config)
+    if chunk_size is None:
+        mem = parse_memory(memory) if isinstance(memory, str) else int(memory)
+        chunk_size = chunk_size_for(prep, mem)
+    elif not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise SweepError(f"--chunk-size must be a whole number >= 1; got {chunk_size!r}")
+    store = Store.open(Path(out), prep.identity, prep.identity_hash, chunk_size)
+    if "scenario_ref" not in store.manifest:
+        store.update_manifest(scenario_ref=config.scenario_ref, parameter_columns=prep.parameter_columns)
+    chunk_size = store.chunk_size
+    missing = store.missing_chunks()
+    if max_chunks is not None:
+        missing = missing[:max_chunks]
+    done_runs = prep.config.n - sum(len(store.chunk_runs(c)) for c in store.missing_chunks())
+    progress = _Progress(prep.config.n, done_runs, quiet)
+    payload = prep.payload()
+    compile_events: list[tuple[int, float]] = []
+    computed = []
+    try:
+        if missing:
+            if dask is None:
+                progress.note(f"compiling the batched closed loop ({chunk_size} runs per chunk) ...")
+                results = (compute_chunk(payload, c, chunk_size) for c in missing)
+            else:
+                progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
+                results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
+            for res in results:
+                store.write_chunk(res["chunk"], res["table"])
+                computed.append(res["chunk"])
+                if res["compiled"]:
+                    compile_events.append((res["pid"], res["compile_s"]))
+                progress.advance(res["table"].num_rows)
+    finally:
+        progress.close()
+    report = None
+    if not store.missing_chunks():
+        report = finalize(store, prep, figures=figures)
+    return SweepOutcome(
+        out=Path(out),
+        n_runs=prep.config.n,
+        chunk_size=chunk_size,
+        n_chunks=store.n_chunks,
+        computed_chunks=sorted(computed),
+        compile_events=compile_events,
+        wall_s=time.perf_counter() - t_start,
+        report=report,
+    )
+
+
+def _numpy_rows(table) -> dict[str, np.ndarray]:
+    """Columns as numpy arrays (strings as object arrays, nulls as None)."""
+    import pyarrow as pa
+
+    rows = {}
+    for name in table.column_names:
+        col = table.column(name)
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            rows[name] = np.asarray(col.to_pylist(), dtype=object)
+        else:
+            rows[name] = col.to_numpy(zero_copy_only=False)
+    return rows
+
+
+def finalize(store, prep: Prepared, *, figures: bool = True, n_worst: int = 3) -> dict[str, Any]:
+    """Assemble runs.parquet/runs.csv and write report.json, report.md and figures."""
+    from quadguard import io
+    from quadguard.sweep_report import (
+        aggregate,
+        classify_rows,
+        markdown,
+        plot_margin_histogram,
+        plot_margin_scatter,
+        plot_worst_runs,
+    )
+    from quadguard.sweep_store import write_csv, write_parquet
+
+    table = store.read_all()
+    write_parquet(store.root / "runs.parquet", table)
+    write_csv(store.root / "runs.csv", table)
+    rows = _numpy_rows(table)
+    report = aggregate(rows, prep.parameter_columns, prep.identity)
+    figs: list[str] = []
+    if figures:
+        masks = classify_rows(rows)
+        figs.append(plot_margin_histogram(rows, masks, store.root / "min_safety_margin_hist.png").name)
+        worst = report["worst_runs"][:n_worst]
+        if worst:
+            results = [(i, simulate_run(prep, i)) for i in worst]
+            figs.append(plot_worst_runs(results, store.root / "worst_runs_d_a.png").name)
+        if report["most_influential_parameter"] is not None:
+            figs.append(
+                plot_margin_scatter(
+                    rows, masks, report["most_influential_parameter"], store.root / "margin_scatter.png"
+                ).name
+            )
+    report["figures"] = figs
+    report["files"] = ["runs.parquet", "runs.csv", "report.json", "report.md", *figs]
+    io.write_json(store.root / "report.json", report)
+    io.atomic_write_text(store.root / "report.md", markdown(report, figs))
+    return report
+
+
+# --- single runs -----------------------------------------------------------------------
+
+
+def run_scenario(prep: Prepared, i: int):
+    """The scenario of run ``i`` (its parameters re-drawn from the seed)."""
+    from quadguard.sweep_params import apply_all, sample
+
+    if not (0 <= i < prep.config.n):
+        raise SweepError(f"run {i} does not exist; this sweep has runs 0 to {prep.config.n - 1}")
+    values = sample(list(prep.specs), prep.config.seed, np.array([i]))
+    return apply_all(prep.scenario, list(prep.specs), [v[0] for v in values])
+
+
+@functools.lru_cache(maxsize=1)
+def _solve_jit():
+    import equinox as eqx
+
+    from quadguard.simulate import solve
+
+    return eqx.filter_jit(solve)
+
+
+def simulate_run(prep: Prepared, i: int):
+    """Run ``i`` alone with full trajectories (a :class:`~quadguard.simulate.SimulationResult`).
+    Infeasible starts are simulated too (they end at once)."""
+    import jax
+
+    from quadguard.simulate import to_result
+
+    scenario = run_scenario(prep, i)
+    t0 = time.perf_counter()
+    raw = jax.block_until_ready(_solve_jit()(scenario, prep.controller))
+    return to_result(raw, scenario, prep.controller, wall_time_s=time.perf_counter() - t0)
+
+
+def rerun(prep: Prepared, i: int, out: Path, *, figures: bool = True, quiet: bool = False) -> dict[str, Any]:
+    """``--rerun I``: run ``i`` alone with ``quadguard run``'s full outputs in
+    ``out/rerun-IIIII/`` (summary.json, trajectory.csv, figures, parameters.json).
+
+    Returns the run's summary (with the sweep row's metrics under ``sweep_row`` when
+    the sweep has stored that run)."""
+    from quadguard import io
+    from quadguard.cli import run_and_write
+    from quadguard.sweep_params import sample, value_columns
+
+    scenario = run_scenario(prep, i)
+    folder = Path(out) / f"rerun-{i:05d}"
+    try:
+        import quadguard.plots  # noqa: F401
+    except ImportError:
+        if figures and not quiet:
+            print("quadguard.plots is not available; writing the rerun without figures", file=sys.stderr)
+        figures = False
+    _, summ = run_and_write(scenario, prep.controller, folder, figures=figures, quiet=quiet)
+    values = sample(list(prep.specs), prep.config.seed, np.array([i]))
+    params = {k: float(v[0]) for k, v in value_columns(list(prep.specs), values).items()}
+    info: dict[str, Any] = {"run": i, "parameters": params, "sweep": prep.identity}
+    row = _stored_row(Path(out), i)
+    if row is not None:
+        info["sweep_row"] = row
+        summ["sweep_row"] = row
+        if not quiet:
+            print(
+                f"run {i}: min safety margin {summ['min_safety_margin']} (rerun) vs "
+                f"{row.get('min_safety_margin')} (sweep); status {summ['status']} vs {row.get('status')}"
+            )
+    io.write_json(folder / "parameters.json", info)
+    return summ
+
+
+def _stored_row(out: Path, i: int) -> dict[str, Any] | None:
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    path = out / "runs.parquet"
+    if path.exists():
+        tables = [pq.read_table(path)]
+    else:
+        tables = [pq.read_table(p) for p in sorted((out / "chunks").glob("chunk-*.parquet"))]
+    for t in tables:
+        sel = t.filter(pc.equal(t.column("run"), i))
+        if sel.num_rows:
+            return {k: v[0] for k, v in sel.to_pydict().items()}
+    return None
+
+
+# --- command line ----------------------------------------------------------------------
+
+
+def _sweep_section(ref: str) -> dict[str, Any]:
+    """The ``[sweep]`` table of a scenario file (empty if none)."""
+    path = _scenario_file(ref)
+    if path is None:
+        return {}
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError:
+        return {}  # the scenario loader reports the syntax error with its location
+    section = data.get("sweep", {})
+    if not isinstance(section, dict):
+        raise SweepError(f"{path}: [sweep] must be a table")
+    allowed = {"n", "seed", "controller", "variant", "duration", "vary", "memory", "chunk_size"}
+    unknown = sorted(set(section) - allowed)
+    if unknown:
+        raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)} in [sweep]; allowed: {', '.join(sorted(allowed))}")
+    vary = section.get("vary", {})
+    if isinstance(vary, dict):
+        specs = []
+        for k, v in vary.items():
+            if not isinstance(v, str):
+                raise SweepError(f"{path}: [sweep.vary] '{k}' must be a string like \"uniform(0, 2)\"")
+            specs.append(f"{k[:-1]}*={v}" if k.endswith("*") else f"{k}={v}")
+        section = {**section, "vary": specs}
+    elif isinstance(vary, list) and all(isinstance(v, str) for v in vary):
+        section = {**section, "vary": list(vary)}
+    else:
+        raise SweepError(f"{path}: [sweep] vary must be a table PATH = \"DIST\" or a list of \"PATH=DIST\"")
+    return section
+
+
+def _merge_vary(file_specs: list[str], cli_specs: list[str]) -> tuple[str, ...]:
+    """The file's specs, replaced by a command-line spec of the same path."""
+
+    def path_of(spec: str) -> str:
+        return spec.split("=", 1)[0].strip().rstrip("*").replace(" ", "")
+
+    cli_paths = {path_of(s) for s in cli_specs}
+    return tuple([s for s in file_specs if path_of(s) not in cli_paths] + list(cli_specs))
+
+
+def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
+    """The sweep config from the command line (+ the scenario file's [sweep] section)
+    and the run options (memory, chunk_size)."""
+    section = _sweep_section(args.scenario)
+
+    def pick(name, default):
+        value = getattr(args, name)
+        return value if value is not None else section.get(name, default)
+
+    config = SweepConfig(
+        scenario_ref=args.scenario,
+        controller=pick("controller", "composite_barrier"),
+        variant=pick("variant", "default"),
+        n=pick("n", 100),
+        seed=pick("seed", 0),
+        vary=_merge_vary(section.get("vary", []), args.vary or []),
+        duration=pick("duration", None),
+    )
+    options = {"memory": pick("memory", DEFAULT_MEMORY), "chunk_size": pick("chunk_size", None)}
+    return config, options
+
+
+def _cmd_sweep(args) -> int:
+    from quadguard.cli import enable_compilation_cache
+
+    enable_compilation_cache()
+    config, options = config_from_args(args)
+    out = Path(args.out)
+    if args.rerun is not None:
+        prep = prepare(config)
+        mpath = out / "manifest.json"
+        if mpath.exists():
+            manifest = json.loads(mpath.read_text())
+            if manifest.get("config_hash") != prep.identity_hash:
+                from quadguard.sweep_store import _describe_difference
+
+                raise SweepError(
+                    f"--rerun {args.rerun}: {out} holds a different sweep "
+                    f"({_describe_difference(manifest.get('config', {}), prep.identity)}); give the "
+                    "sweep's own command"
+                )
+        summ = rerun(prep, args.rerun, out, figures=not args.no_figures, quiet=args.quiet)
+        return 0 if summ["status"] == "completed" else 1
+    outcome = run_sweep(
+        config,
+        out,
+        memory=options["memory"],
+        chunk_size=options["chunk_size"],
+        dask=args.dask,
+        figures=not args.no_figures,
+        quiet=args.quiet,
+    )
+    rep = outcome.report
+    if not args.quiet and rep is not None:
+        r = rep["rates"]
+
+        def fmt(x):
+            if x["rate"] is None:
+                return "-"
+            return f"{100 * x['rate']:.1f}% [{100 * x['wilson95'][0]:.1f}, {100 * x['wilson95'][1]:.1f}]"
+
+        print(
+            f"{outcome.n_runs} runs ({len(outcome.computed_chunks)} of {outcome.n_chunks} chunks computed now, "
+            f"{outcome.wall_s:.1f} s): safety violations {fmt(r['safety'])}, performance violations "
+            f"{fmt(r['performance'])}, not completed {fmt(r['not_completed'])}; wrote {out}/report.md"
+        )
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register ``quadguard sweep``."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="Monte Carlo sweep: many runs with drawn parameters, rates with confidence intervals",
+        description=(
+            "Run N closed loops with parameters drawn from distributions, batched (jax.vmap) in "
+            "chunks that are saved as they finish; rerunning the same command resumes. "
+            "PATH=DIST sets a scenario parameter to a draw, PATH*=DIST scales it by one, e.g. "
+            "--vary 'attacker.p_a0[0]=uniform(0, 2)' --vary 'plant.J*=uniform(0.8, 1.2)'. "
+            "Distributions: uniform(a, b), loguniform(a, b), normal(mu, sigma), choice(v, ...), "
+            "grid(a, b, n). A scenario file's [sweep] table gives defaults. See docs/sweeps.md."
+        ),
+    )
+    p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
+    p.add_argument("--controller", default=None, help="controller name (default composite_barrier)")
+    p.add_argument("--variant", default=None, choices=("default", "printed"), help="composite-barrier variant")
+    p.add_argument("--n", type=int, default=None, help="number of runs (default 100)")
+    p.add_argument("--seed", type=int, default=None, help="PRNG seed of the draws (default 0)")
+    p.add_argument("--out", required=True, help="output folder (the durable store)")
+    p.add_argument("--vary", action="append", metavar="PATH=DIST", help="a parameter and its distribution (repeatable)")
+    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
+    p.add_argument("--memory", default=None, help=f"memory budget of one chunk, e.g. 2GB (default {DEFAULT_MEMORY})")
+    p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None, help="runs per chunk (overrides --memory)")
+    p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    p.set_defaults(func=_cmd_sweep)
+
+
+__all__ = [
+    "DEFAULT_MEMORY",
+    "Prepared",
+    "SweepConfig",
+    "SweepError",
+    "SweepOutcome",
+    "add_parser",
+    "bytes_per_run",
+    "chunk_size_for",
+    "compute_chunk",
+    "config_from_args",
+    "finalize",
+    "parse_memory",
+    "prepare",
+    "rerun",
+    "run_scenario",
+    "run_sweep",
+    "simulate_run",
+]

@@ -1,0 +1,300 @@
+"""The aggregate of a sweep: rates with Wilson intervals, distributions, figures.
+
+Classification of a run (one row of ``runs.parquet``):
+
+* **infeasible start** - the drawn parameters violate a constraint at t = 0
+  (``status == "infeasible_start"``). The controller never had a chance; these runs
+  are counted and listed but left out of every rate's denominator.
+* **safety violation** - the run ended on the safety constraint (eq 8), or its
+  minimum safety margin ``d_a - Omega_a`` over the run is negative (possible for a
+  controller that does not stop at violations).
+* **performance violation** - the same for the performance constraints (eqs 10-11)
+  and the barrier domain ``Omega_H > 2 eps``.
+* **not completed** - any ending other than ``completed`` (a violation,
+  ``step_size_collapsed``, ``non_finite``, ``max_steps_reached``, ``solver_failed``).
+
+Rates come with 95% Wilson score intervals (:func:`wilson_interval`), which stay
+inside [0, 1] and behave at 0 and n successes, unlike the normal approximation.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from quadguard.simulate import MARGIN_NAMES
+
+Z95 = 1.959963984540054
+
+#: the columns summarised as distributions in the report
+DISTRIBUTION_COLUMNS = (
+    "min_safety_margin",
+    "min_upper_margin",
+    "min_lower_margin",
+    "min_d_a",
+    "final_tracking_error",
+    "final_speed_error",
+    "effort_u",
+    "effort_tau",
+    "peak_thrust",
+    "num_steps",
+)
+QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k / n`` (``(nan, nan)`` if n = 0)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def classify_rows(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Boolean masks ``feasible``, ``safety``, ``performance``, ``not_completed``."""
+    status = np.asarray(rows["status"], dtype=object)
+    constraint = np.asarray(rows["violated_constraint"], dtype=object)
+    feasible = status != "infeasible_start"
+
+    def neg(col):
+        x = np.asarray(rows[col], dtype=float)
+        return np.isfinite(x) & (x < 0)
+
+    safety = feasible & ((constraint == "safety") | neg("min_safety_margin"))
+    perf = feasible & (
+        np.isin(constraint, ["upper", "lower", "bound"])
+        | neg("min_upper_margin")
+        | neg("min_lower_margin")
+        | neg("min_bound_margin")
+    )
+    return {
+        "feasible": feasible,
+        "safety": safety,
+        "performance": perf,
+        "not_completed": feasible & (status != "completed"),
+    }
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation (average ranks for ties); nan when undefined."""
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return math.nan
+
+    def rank(a):
+        order = np.argsort(a, kind="stable")
+        r = np.empty(a.size)
+        r[order] = np.arange(a.size)
+        # average ranks over ties
+        _, inv, counts = np.unique(a, return_inverse=True, return_counts=True)
+        sums = np.bincount(inv, weights=r)
+        return (sums / counts)[inv]
+
+    return float(np.corrcoef(rank(x), rank(y))[0, 1])
+
+
+def _stats(x: np.ndarray) -> dict[str, Any]:
+    x = np.asarray(x, dtype=float)
+    fin = x[np.isfinite(x)]
+    if not fin.size:
+        return {"count": 0}
+    return {
+        "count": int(fin.size),
+        "mean": float(fin.mean()),
+        "std": float(fin.std()),
+        "quantiles": {f"{q:g}": float(np.quantile(fin, q)) for q in QUANTILES},
+    }
+
+
+def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config: dict) -> dict[str, Any]:
+    """``report.json``'s content from the columns of ``runs.parquet``."""
+    masks = classify_rows(rows)
+    n_feasible = int(masks["feasible"].sum())
+    rates = {}
+    for key in ("safety", "performance", "not_completed"):
+        k = int(masks[key].sum())
+        lo, hi = wilson_interval(k, n_feasible)
+        rates[key] = {
+            "count": k,
+            "n": n_feasible,
+            "rate": (k / n_feasible) if n_feasible else None,
+            "wilson95": [lo, hi] if n_feasible else None,
+        }
+    status, counts = np.unique(np.asarray(rows["status"], dtype=object).astype(str), return_counts=True)
+    constraint = np.asarray(rows["violated_constraint"], dtype=object)
+    margin = np.asarray(rows["min_safety_margin"], dtype=float)
+    influence = {}
+    for col in parameter_columns:
+        influence[col] = spearman(np.asarray(rows[col], dtype=float)[masks["feasible"]], margin[masks["feasible"]])
+    ranked = [c for c in parameter_columns if math.isfinite(influence[c])]
+    ranked.sort(key=lambda c: -abs(influence[c]))
+    worst_order = np.argsort(np.where(np.isfinite(margin) & masks["feasible"], margin, np.inf), kind="stable")
+    worst = [int(rows["run"][i]) for i in worst_order[: min(5, n_feasible)]]
+    return {
+        "config": config,
+        "n_runs": int(len(rows["run"])),
+        "n_feasible": n_feasible,
+        "n_infeasible_start": int((~masks["feasible"]).sum()),
+        "rates": rates,
+        "status_counts": {str(s): int(c) for s, c in zip(status, counts)},
+        "violated_constraint_counts": {
+            k: int(np.sum(constraint == k)) for k in list(MARGIN_NAMES) + ["non_finite"] if np.any(constraint == k)
+        },
+        "distributions": {c: _stats(np.asarray(rows[c])[masks["feasible"]]) for c in DISTRIBUTION_COLUMNS if c in rows},
+        "influence_on_min_safety_margin": {c: influence[c] for c in parameter_columns},
+        "most_influential_parameter": ranked[0] if ranked else None,
+        "worst_runs": worst,
+    }
+
+
+def _pct(r: dict) -> str:
+    if r["rate"] is None:
+        return "- (no feasible runs)"
+    lo, hi = r["wilson95"]
+    return f"{100 * r['rate']:.2f}% ({r['count']}/{r['n']}; 95% Wilson [{100 * lo:.2f}%, {100 * hi:.2f}%])"
+
+
+def markdown(report: dict[str, Any], figures: list[str]) -> str:
+    """``report.md``."""
+    cfg = report["config"]
+    lines = [
+        f"# Sweep: {cfg['scenario']} / {cfg['controller']} ({cfg['variant']})",
+        "",
+        f"{report['n_runs']} runs, seed {cfg['seed']}, horizon {cfg.get('duration_s')} s.",
+        "",
+        "Varied parameters:",
+        "",
+    ]
+    lines += [f"- `{v}`" for v in cfg["vary"]] or ["- (none)"]
+    lines += ["", "## Rates", ""]
+    if report["n_infeasible_start"]:
+        lines += [
+            f"{report['n_infeasible_start']} draws violate a constraint at t = 0 (status `infeasible_start`); "
+            "they are left out of the rates below.",
+            "",
+        ]
+    lines += [
+        "| outcome | rate |",
+        "|---|---|",
+        f"| safety violation (eq 8) | {_pct(report['rates']['safety'])} |",
+        f"| performance violation (eqs 10-11) | {_pct(report['rates']['performance'])} |",
+        f"| did not complete | {_pct(report['rates']['not_completed'])} |",
+        "",
+        "Endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["status_counts"].items())) + ".",
+        "",
+        "## Distributions (feasible runs)",
+        "",
+        "| metric | mean | min | 5% | 50% | 95% | max |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, st in report["distributions"].items():
+        if not st.get("count"):
+            lines.append(f"| {name} | - | - | - | - | - | - |")
+            continue
+        q = st["quantiles"]
+        lines.append(
+            f"| {name} | {st['mean']:.4g} | {q['0']:.4g} | {q['0.05']:.4g} | {q['0.5']:.4g} | "
+            f"{q['0.95']:.4g} | {q['1']:.4g} |"
+        )
+    infl = report["influence_on_min_safety_margin"]
+    if infl:
+        lines += ["", "## Influence on the min safety margin (Spearman rank correlation)", ""]
+        lines += ["| parameter | rho |", "|---|---|"]
+        for c, r in sorted(infl.items(), key=lambda kv: -abs(kv[1]) if math.isfinite(kv[1]) else 0):
+            lines.append(f"| `{c}` | {r:.3f} |" if math.isfinite(r) else f"| `{c}` | - |")
+    lines += ["", f"Worst runs by min safety margin: {', '.join(map(str, report['worst_runs'])) or '-'} "
+              "(re-run one with `--rerun I`)."]
+    if figures:
+        lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+# --- figures -----------------------------------------------------------------------
+
+
+def plot_margin_histogram(rows, masks, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.asarray(rows["min_safety_margin"], dtype=float)[masks["feasible"]]
+    x = x[np.isfinite(x)]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(x, bins=max(10, min(60, int(np.sqrt(max(x.size, 1))) * 2)), color="tab:blue", alpha=0.8)
+    ax.axvline(0.0, color="tab:red", lw=1.5, label="violation")
+    ax.set_xlabel(r"min safety margin $d_a - \Omega_a$ (m)")
+    ax.set_ylabel("runs")
+    ax.set_title(f"min safety margin over {x.size} runs")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_worst_runs(results: list[tuple[int, Any]], path: Path) -> Path:
+    """d_a(t) against Omega_a(s(t)) of the worst runs (full re-simulations)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for k, (run, res) in enumerate(results):
+        colour = f"C{k}"
+        ax.plot(res.t, res.signals["d_a"], color=colour, lw=1.5, label=f"run {run}: $d_a$ ({res.status})")
+        ax.plot(res.t, res.signals["Omega_a"], color=colour, lw=1.0, ls="--")
+    ax.plot([], [], color="k", ls="--", lw=1.0, label=r"$\Omega_a(s)$")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m")
+    ax.set_title(r"worst runs: distance to the attacker $d_a$ against the bound $\Omega_a$")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_margin_scatter(rows, masks, parameter: str, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    feas = masks["feasible"]
+    x = np.asarray(rows[parameter], dtype=float)[feas]
+    y = np.asarray(rows["min_safety_margin"], dtype=float)[feas]
+    status = np.asarray(rows["status"], dtype=object)[feas].astype(str)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, st in enumerate(sorted(set(status))):
+        sel = status == st
+        ax.scatter(x[sel], y[sel], s=8, color=f"C{k}", label=st, alpha=0.7)
+    ax.axhline(0.0, color="tab:red", lw=1.0)
+    ax.set_xlabel(parameter)
+    ax.set_ylabel(r"min safety margin $d_a - \Omega_a$ (m)")
+    ax.set_title(f"min safety margin against {parameter}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+__all__ = [
+    "aggregate",
+    "classify_rows",
+    "markdown",
+    "plot_margin_histogram",
+    "plot_margin_scatter",
+    "plot_worst_runs",
+    "spearman",
+    "wilson_interval",
+]

@@ -1,0 +1,338 @@
+"""Monte Carlo sweeps: parameter paths and distributions, batched = sequential,
+durability (kill and resume), Dask, reports.
+
+One sweep configuration (``CONFIG``, chunk size ``CHUNK``) serves every test that
+compiles, so the batch program is compiled once in this process (and once more, cold,
+by the first subprocess, which fills a persistent compilation cache that the later
+subprocesses and the Dask workers read).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import quadguard  # noqa: F401  (x64)
+from quadguard import metrics, scenarios
+from quadguard.errors import QuadguardError
+from quadguard.simulate import simulate
+from quadguard.sweep import (
+    SweepConfig,
+    SweepError,
+    chunk_size_for,
+    parse_memory,
+    prepare,
+    rerun,
+    run_scenario,
+    run_sweep,
+)
+from quadguard.sweep_params import (
+    SweepSpecError,
+    check_unique,
+    parse_distribution,
+    parse_vary,
+    sample,
+)
+from quadguard.sweep_report import spearman, wilson_interval
+from quadguard.sweep_store import SweepStoreError
+
+VARY = (
+    "attacker.p_a0[0]=uniform(0, 2)",
+    "attacker.p_a0[2]=uniform(8, 11)",
+    "plant.N1.amplitude=uniform(0, 0.3)",
+    "plant.J*=uniform(0.8, 1.2)",
+    "initial.v0[1]=choice(0, 0, 0, 20)",  # 20 m/s sideways: the loop stiffens and stops early
+)
+CONFIG = SweepConfig(scenario_ref="paper", n=40, seed=7, vary=VARY, duration=1.0)
+CHUNK = 2
+CLI_ARGS = ["--scenario", "paper", "--n", "40", "--seed", "7", "--duration", "1", "--chunk-size", str(CHUNK)]
+for _v in VARY:
+    CLI_ARGS += ["--vary", _v]
+
+
+def read_runs(folder: Path) -> dict:
+    return pq.read_table(Path(folder) / "runs.parquet").to_pydict()
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """Persistent compilation cache shared by this module's subprocesses."""
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The sweep, computed in this process without interruption."""
+    out = tmp_path_factory.mktemp("sweep-ref")
+    outcome = run_sweep(CONFIG, out, chunk_size=CHUNK, figures=True)
+    return out, outcome
+
+
+# --- parameters, distributions, sampling (no compilation) ------------------------------
+
+
+def test_distribution_parsing_and_errors():
+    assert parse_distribution("uniform(0, 2)").args == (0.0, 2.0)
+    assert parse_distribution(" normal(-1,0.5) ").kind == "normal"
+    assert parse_distribution("choice(1, 2.5, -3)").args == (1.0, 2.5, -3.0)
+    assert list(parse_distribution("grid(0, 1, 3)").grid_values) == [0.0, 0.5, 1.0]
+    for bad, words in [
+        ("unifrom(0, 1)", "did you mean 'uniform'"),
+        ("uniform(1, 0)", "a < b"),
+        ("normal(0, -1)", "sigma > 0"),
+        ("grid(0, 1, 2.5)", "whole number"),
+        ("uniform(0)", "takes 2 arguments"),
+        ("uniform(a, 1)", "finite numbers"),
+        ("choice()", "at least one"),
+        ("loguniform(0, 1)", "0 < a < b"),
+        ("2.0", "cannot read"),
+    ]:
+        with pytest.raises(SweepSpecError, match=words.replace("(", r"\(")):
+            parse_distribution(bad)
+
+
+def test_paths_are_checked_against_the_scenario():
+    sc = scenarios.paper(duration=1.0)
+    spec = parse_vary(sc, "plant.J[0, 0]=uniform(0.05, 0.2)")
+    assert spec.index == (0, 0) and spec.columns == ["plant.J[0,0]"]
+    assert parse_vary(sc, "attacker.p_a0=normal(0, 1)").columns == [f"attacker.p_a0[{i}]" for i in range(3)]
+    assert parse_vary(sc, "plant.J*=uniform(0.8, 1.2)").shape == ()
+    assert parse_vary(sc, "obstacles[1].radius=uniform(0.1, 1)").nominal == pytest.approx(0.5)
+    assert parse_vary(sc, "attacker.law.c[1]=choice(0.4, 0.7)").nominal == pytest.approx(0.55)
+    cases = [
+        ("attacker.pa0=uniform(0, 1)", "did you mean 'p_a0'.*valid names there: law, p_a0"),
+        ("plant.N1.amp[2]=uniform(0, 1)", "valid names there: amplitude, frequency"),
+        ("duration=uniform(1, 2)", "static setting.*--duration"),
+        ("solver.rtol=uniform(1e-8, 1e-6)", "static setting"),
+        ("mission.p_d=uniform(0, 1)", "function"),
+        ("initial.sdot0=uniform(0, 1)", "unset"),
+        ("plant.J[3, 0]=uniform(0, 1)", "out of range.*shape is \\(3, 3\\)"),
+        ("plant.N1=uniform(0, 1)", "plant.N1.amplitude"),
+        ("plant.J=grid(0, 1, 3)", "grid needs a single number"),
+        ("plant.m", "write PATH=DIST"),
+    ]
+    for text, words in cases:
+        with pytest.raises(SweepSpecError, match=words):
+            parse_vary(sc, text)
+    with pytest.raises(SweepSpecError, match="both vary attacker.p_a0"):
+        check_unique([parse_vary(sc, "attacker.p_a0=uniform(0, 1)"), parse_vary(sc, "attacker.p_a0[1]=uniform(0, 1)")])
+    check_unique([parse_vary(sc, "attacker.p_a0[0]=uniform(0, 1)"), parse_vary(sc, "attacker.p_a0[1]=uniform(0, 1)")])
+
+
+def test_draws_depend_only_on_seed_path_and_run_index():
+    sc = scenarios.paper(duration=1.0)
+    specs = [parse_vary(sc, v) for v in VARY]
+    full = sample(specs, 7, np.arange(10))
+    part = sample(specs, 7, np.arange(3, 7))
+    for a, b in zip(full, part):
+        np.testing.assert_array_equal(a[3:7], b)
+    # order of the specs and the presence of others do not matter
+    alone = sample([specs[2]], 7, np.arange(10))[0]
+    np.testing.assert_array_equal(alone, full[2])
+    # another seed gives other draws, inside the distribution's support
+    other = sample(specs, 8, np.arange(10))
+    assert not np.allclose(other[0], full[0])
+    assert np.all((full[0] >= 0) & (full[0] < 2)) and full[2].shape == (10, 3)
+    # grids walk through the Cartesian product, first grid slowest, then cycle
+    g = [parse_vary(sc, "plant.m=grid(3, 5, 3)"), parse_vary(sc, "design.position.K_v=grid(0.5, 1.0, 2)")]
+    m, kv = sample(g, 0, np.arange(7))
+    assert list(m) == [3, 3, 4, 4, 5, 5, 3] and list(kv) == [0.5, 1.0, 0.5, 1.0, 0.5, 1.0, 0.5]
+
+
+def test_wilson_interval_and_spearman():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == pytest.approx(0.0, abs=1e-15) and hi == pytest.approx(1.96**2 / (10 + 1.96**2), rel=2e-3)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson_interval(10, 10)
+    assert hi == pytest.approx(1.0) and lo == pytest.approx(1 - 1.96**2 / (10 + 1.96**2), rel=2e-3)
+    assert all(math.isnan(x) for x in wilson_interval(0, 0))
+    x = np.arange(20.0)
+    assert spearman(x, x**3) == pytest.approx(1.0)
+    assert spearman(x, -np.exp(x)) == pytest.approx(-1.0)
+
+
+def test_memory_budget_sets_the_chunk_size():
+    assert parse_memory("2GB") == 2_000_000_000
+    assert parse_memory("1.5GiB") == int(1.5 * 2**30)
+    assert parse_memory("512") == 512_000_000
+    with pytest.raises(SweepError, match="cannot read --memory"):
+        parse_memory("lots")
+    prep = prepare(SweepConfig(scenario_ref="paper", n=5000, vary=VARY))
+    small, big = chunk_size_for(prep, parse_memory("100MB")), chunk_size_for(prep, parse_memory("8GB"))
+    assert 1 <= small < big <= 1024
+    assert chunk_size_for(prepare(SweepConfig(scenario_ref="paper", n=3)), parse_memory("8GB")) == 3
+
+
+# --- the batched computation --------------------------------------------------------
+
+
+SUMMARY_KEYS = (
+    "duration_s",
+    "min_safety_margin",
+    "min_upper_margin",
+    "min_lower_margin",
+    "min_d_a",
+    "t_min_d_a",
+    "final_tracking_error",
+    "final_speed_error",
+    "final_thrust",
+    "peak_thrust",
+    "peak_torque",
+    "max_attitude_error_last_half",
+    "path_progress",
+)
+
+
+@pytest.mark.slow
+def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
+    out, outcome = reference
+    rows = read_runs(out)
+    assert rows["run"] == list(range(CONFIG.n))
+    prep = prepare(CONFIG)
+    stopped = [i for i, s in enumerate(rows["status"]) if s != "completed"]
+    assert stopped and len(stopped) < CONFIG.n  # both endings are represented
+    for i in (0, 5, 39, stopped[0]):  # first chunk, a middle one, the last, an early stop
+        result = simulate(run_scenario(prep, i), prep.controller)
+        summ, effort = metrics.summary(result), metrics.control_effort(result)
+        assert rows["status"][i] == result.status
+        for key in SUMMARY_KEYS:
+            assert rows[key][i] == pytest.approx(summ[key], rel=1e-6, abs=1e-9), (i, key)
+        for key in ("effort_u", "effort_tau"):
+            assert rows[key][i] == pytest.approx(effort[key], rel=1e-6), (i, key)
+        if result.status == "completed":
+            assert abs(rows["num_steps"][i] - result.num_steps) <= max(2, 0.02 * result.num_steps)
+        # the drawn parameters are the ones the run used
+        assert rows["attacker.p_a0[0]"][i] == pytest.approx(float(result.scenario.attacker.p_a0[0]))
+        assert rows["plant.J*"][i] * 0.109 == pytest.approx(float(result.scenario.plant.J[0, 0]))
+    # one compilation served every chunk of the in-process sweep
+    assert len(outcome.compile_events) == 1 and outcome.n_chunks == 20
+
+
+@pytest.mark.slow
+def test_report_and_figures(reference):
+    out, outcome = reference
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_runs"] == 40 and report["config"]["vary"] == sorted(VARY, key=lambda v: v.split("=")[0].rstrip("*"))
+    for key in ("safety", "performance", "not_completed"):
+        r = report["rates"][key]
+        assert r["n"] == report["n_feasible"] and 0 <= r["wilson95"][0] <= r["rate"] <= r["wilson95"][1] <= 1
+    assert set(report["distributions"]) >= {"min_safety_margin", "final_tracking_error", "effort_u"}
+    # the attacker's height start sets its distance: it drives the safety margin
+    assert report["most_influential_parameter"] == "attacker.p_a0[2]"
+    for fig in report["figures"]:
+        assert (out / fig).stat().st_size > 10_000
+    assert len(report["figures"]) == 3
+    text = (out / "report.md").read_text()
+    assert "Wilson" in text and "attacker.p_a0[0]" in text
+    csv_lines = (out / "runs.csv").read_text().strip().splitlines()
+    assert len(csv_lines) == 41 and csv_lines[0].startswith('"run"')
+
+
+@pytest.mark.slow
+def test_same_command_resumes_and_other_command_is_refused(reference, tmp_path):
+    out, _ = reference
+    again = run_sweep(CONFIG, out, chunk_size=7, figures=False)  # the store keeps its chunk size
+    assert again.computed_chunks == [] and again.chunk_size == CHUNK
+    other = SweepConfig(scenario_ref="paper", n=40, seed=8, vary=VARY, duration=1.0)
+    with pytest.raises(SweepStoreError, match='seed: 7 there, 8 here'):
+        run_sweep(other, out, chunk_size=CHUNK)
+    (tmp_path / "stray.txt").write_text("not a sweep")
+    with pytest.raises(SweepStoreError, match="holds no sweep manifest"):
+        run_sweep(CONFIG, tmp_path, chunk_size=CHUNK)
+
+
+@pytest.mark.slow
+def test_rerun_reproduces_the_stored_run(reference):
+    out, _ = reference
+    rows = read_runs(out)
+    i = 11
+    summ = rerun(prepare(CONFIG), i, out, figures=False, quiet=True)
+    folder = out / f"rerun-{i:05d}"
+    assert (folder / "trajectory.csv").exists() and (folder / "summary.json").exists()
+    params = json.loads((folder / "parameters.json").read_text())["parameters"]
+    assert params["attacker.p_a0[0]"] == rows["attacker.p_a0[0]"][i]
+    assert summ["min_safety_margin"] == pytest.approx(rows["min_safety_margin"][i], rel=1e-6)
+    with pytest.raises(SweepError, match="runs 0 to 39"):
+        rerun(prepare(CONFIG), 40, out)
+
+
+def _cli(args, env, **kw):
+    return subprocess.Popen(
+        [sys.executable, "-m", "quadguard.cli", "sweep", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
+
+
+@pytest.mark.slow
+def test_killed_sweep_resumes_to_the_uninterrupted_result(reference, cache_dir, tmp_path):
+    ref_out, _ = reference
+    out = tmp_path / "killed"
+    env = {**os.environ, "QUADGUARD_CACHE_DIR": str(cache_dir), "MPLBACKEND": "Agg"}
+    args = [*CLI_ARGS, "--out", str(out), "--no-figures", "--quiet"]
+    proc = _cli(args, env)
+    first = out / "chunks" / "chunk-00000.parquet"
+    deadline = time.monotonic() + 600
+    while not first.exists():
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.monotonic() < deadline, "the sweep wrote no chunk in 600 s"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk-*.parquet")}
+    assert 1 <= len(done_before) < 20, "the kill should land mid-sweep"
+    assert not (out / "runs.parquet").exists()
+    resumed = _cli(args, env)
+    log = resumed.communicate(timeout=600)[0]
+    assert resumed.returncode == 0, log
+    # chunks finished before the kill were kept, not recomputed
+    for name, mtime in done_before.items():
+        assert (out / "chunks" / name).stat().st_mtime_ns == mtime
+    assert not list((out / "chunks").glob(".*tmp"))
+    assert read_runs(out) == read_runs(ref_out)
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_matches_in_process(reference, cache_dir, tmp_path, monkeypatch):
+    distributed = pytest.importorskip("dask.distributed")
+    ref_out, _ = reference
+    monkeypatch.setenv("QUADGUARD_CACHE_DIR", str(cache_dir))  # inherited by the workers
+    with distributed.LocalCluster(
+        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
+    ) as cluster:
+        # through the address, as `quadguard sweep --dask ADDRESS` does
+        outcome = run_sweep(CONFIG, tmp_path / "dask", chunk_size=CHUNK, dask=cluster.scheduler_address, figures=False)
+        with distributed.Client(cluster) as client:
+            worker_pids = set(client.run(os.getpid).values())
+    assert outcome.computed_chunks == list(range(20))
+    pids = [pid for pid, _ in outcome.compile_events]
+    assert len(pids) == len(set(pids)), "a worker compiled more than once"
+    assert set(pids) <= worker_pids and os.getpid() not in pids
+    assert read_runs(tmp_path / "dask") == read_runs(ref_out)
+
+
+def test_cli_reports_bad_input_on_one_line(tmp_path, capsys):
+    from quadguard.cli import main
+
+    code = main(["sweep", "--out", str(tmp_path / "x"), "--n", "3", "--vary", "attacker.pa0[0]=uniform(0, 1)"])
+    err = capsys.readouterr().err
+    assert code == 2 and "did you mean 'p_a0'" in err and len(err.strip().splitlines()) == 1
+    code = main(["sweep", "--out", str(tmp_path / "y"), "--n", "0"])
+    assert code == 2 and "--n must be" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(QuadguardError):
+        SweepConfig(scenario_ref="paper", seed=-1)
