@@ -164,7 +164,7 @@ class SolverSettings(eqx.Module):
     atol: float = eqx.field(static=True, default=1e-9)
     dt0: float = eqx.field(static=True, default=1e-4)
     max_steps: int = eqx.field(static=True, default=1_000_000)
-    dtmin: float = eqx.field(static=True, default=1e-9)
+    dtmin: float = eqx.field(static=True, default=1e-12)
     save_dt: float = eqx.field(static=True, default=0.01)
 
 
