@@ -113,6 +113,7 @@ class AttitudeLoop(eqx.Module):
     command_filter: float | None = eqx.field(static=True, default=20.0)
     rho_projection: bool = eqx.field(static=True, default=True)
     eps_tau: float | None = eqx.field(static=True, default=None)
+    rho_min: float = eqx.field(static=True, default=0.0)
 
     def init(self, Theta_d0: Vec3, rho_J_hat0: Scalar, mu_J_hat0: Scalar) -> AttitudeState:
         return AttitudeState(
@@ -187,7 +188,7 @@ class AttitudeLoop(eqx.Module):
         # (42), (43)
         rho_dot = gains.n_rho_J * (Psi_z @ tau_bar) - gains.sigma_rho_J * state.rho_J_hat
         if self.rho_projection:
-            rho_dot = jnp.where((state.rho_J_hat <= 0.0) & (rho_dot < 0.0), 0.0, rho_dot)
+            rho_dot = jnp.where((state.rho_J_hat <= self.rho_min) & (rho_dot < 0.0), 0.0, rho_dot)
         mu_dot = gains.n_mu_J * robust_gain(zXi_sq, eps_r) - gains.sigma_mu_J * state.mu_J_hat
 
         state_dot = AttitudeState(
