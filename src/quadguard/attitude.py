@@ -107,7 +107,9 @@ class AttitudeLoop(eqx.Module):
             ``Theta_d`` (deviation D2), or ``None`` for the law as printed.
         rho_projection: keep ``rhohat_J >= 0`` by projection (deviation D3).
         eps_tau: the Lemma 2.1 constant used in (40), (41), (43), or ``None`` to use
-            the design's ``eps_r`` as printed (deviation D4).
+            the design's ``eps_r`` as printed (a study knob, see docs/deviations.md).
+        rho_min: projection floor for ``rhohat_J`` (D3 uses 0; a positive floor is a
+            study knob, see docs/deviations.md).
     """
 
     command_filter: float | None = eqx.field(static=True, default=20.0)
