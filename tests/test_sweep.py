@@ -202,19 +202,30 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
     prep = prepare(CONFIG)
     stopped = [i for i, s in enumerate(rows["status"]) if s != "completed"]
     assert stopped and len(stopped) < CONFIG.n  # both endings are represented
-    for i in (0, 5, 39, stopped[0]):  # first chunk, a middle one, the last, an early stop
+    for i in (0, 5, 39):  # first chunk, a middle one, the last
         result = simulate(run_scenario(prep, i), prep.controller)
         summ, effort = metrics.summary(result), metrics.control_effort(result)
-        assert rows["status"][i] == result.status
+        assert rows["status"][i] == result.status == "completed"
         for key in SUMMARY_KEYS:
             assert rows[key][i] == pytest.approx(summ[key], rel=1e-6, abs=1e-9), (i, key)
         for key in ("effort_u", "effort_tau"):
             assert rows[key][i] == pytest.approx(effort[key], rel=1e-6), (i, key)
-        if result.status == "completed":
-            assert abs(rows["num_steps"][i] - result.num_steps) <= max(2, 0.02 * result.num_steps)
+        assert abs(rows["num_steps"][i] - result.num_steps) <= max(2, 0.02 * result.num_steps)
         # the drawn parameters are the ones the run used
         assert rows["attacker.p_a0[0]"][i] == pytest.approx(float(result.scenario.attacker.p_a0[0]))
         assert rows["plant.J*"][i] * 0.109 == pytest.approx(float(result.scenario.plant.J[0, 0]))
+    # A run that stops early: the loop stiffens until the step size collapses, where
+    # rounding differences decide the last steps, so the state there (thrust, speed
+    # error, effort: all blowing up) is not reproducible; how and when it stopped, and
+    # the margins up to then, are.
+    i = stopped[0]
+    result = simulate(run_scenario(prep, i), prep.controller)
+    summ = metrics.summary(result)
+    assert rows["status"][i] == result.status == "step_size_collapsed"
+    assert rows["duration_s"][i] == pytest.approx(summ["duration_s"], rel=1e-6)
+    for key in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "min_d_a", "path_progress",
+                "final_tracking_error"):
+        assert rows[key][i] == pytest.approx(summ[key], abs=1e-3), (i, key)
     # one compilation served every chunk of the in-process sweep
     assert len(outcome.compile_events) == 1 and outcome.n_chunks == 20
 
@@ -336,3 +347,19 @@ def test_cli_reports_bad_input_on_one_line(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     with pytest.raises(QuadguardError):
         SweepConfig(scenario_ref="paper", seed=-1)
+
+
+def test_scenario_file_sweep_table_adds_specs(tmp_path):
+    from quadguard.cli import build_parser
+    from quadguard.sweep import config_from_args
+
+    text = (Path(__file__).parents[1] / "examples" / "paper.toml").read_text()
+    path = tmp_path / "paper-sweep.toml"
+    path.write_text(text + '\n[sweep]\n"attacker.p_a0[0]" = "uniform(0, 2)"\n"plant.J*" = "uniform(0.9, 1.1)"\n')
+    args = build_parser().parse_args(
+        ["sweep", "--scenario", str(path), "--out", str(tmp_path / "o"), "--vary", "plant.J*=uniform(0.5, 1.5)"]
+    )
+    config, _ = config_from_args(args)
+    prep = prepare(config)
+    assert [s.text for s in prep.specs] == ["attacker.p_a0[0]=uniform(0, 2)", "plant.J*=uniform(0.5, 1.5)"]
+    assert prep.identity["scenario_file_sha256"] is not None

@@ -31,7 +31,6 @@ import re
 import sys
 import tempfile
 import time
-import tomllib
 import types
 from pathlib import Path
 from typing import Any
@@ -470,6 +469,7 @@ def run_sweep(
     payload = prep.payload()
     compile_events: list[tuple[int, float]] = []
     computed = []
+    t_loop = time.perf_counter()
     try:
         if missing:
             if dask is None:
@@ -486,9 +486,18 @@ def run_sweep(
                 progress.advance(res["table"].num_rows)
     finally:
         progress.close()
+    t_computed = time.perf_counter()
     report = None
     if not store.missing_chunks():
-        report = finalize(store, prep, figures=figures)
+        compile_here = sum(sec for pid, sec in compile_events if pid == os.getpid())
+        timing = {
+            "this_invocation": True,
+            "chunks_computed": len(computed),
+            "setup_s": t_loop - t_start,
+            "compile_s": compile_here,
+            "compute_s": t_computed - t_loop - compile_here,
+        }
+        report = finalize(store, prep, figures=figures, timing=timing)
     return SweepOutcome(
         out=Path(out),
         n_runs=prep.config.n,
@@ -515,8 +524,14 @@ def _numpy_rows(table) -> dict[str, np.ndarray]:
     return rows
 
 
-def finalize(store, prep: Prepared, *, figures: bool = True, n_worst: int = 3) -> dict[str, Any]:
-    """Assemble runs.parquet/runs.csv and write report.json, report.md and figures."""
+def finalize(
+    store, prep: Prepared, *, figures: bool = True, n_worst: int = 3, timing: dict | None = None
+) -> dict[str, Any]:
+    """Assemble runs.parquet/runs.csv and write report.json, report.md and figures.
+
+    ``timing`` (wall-clock split of the invocation that finished the sweep) goes into
+    report.json with the time this step took."""
+    t0 = time.perf_counter()
     from quadguard import io
     from quadguard.sweep_report import (
         aggregate,
@@ -548,6 +563,8 @@ def finalize(store, prep: Prepared, *, figures: bool = True, n_worst: int = 3) -
                 ).name
             )
     report["figures"] = figs
+    if timing is not None:
+        report["timing"] = {**timing, "report_and_figures_s": time.perf_counter() - t0}
     report["files"] = ["runs.parquet", "runs.csv", "report.json", "report.md", *figs]
     io.write_json(store.root / "report.json", report)
     io.atomic_write_text(store.root / "report.md", markdown(report, figs))
@@ -567,26 +584,13 @@ def run_scenario(prep: Prepared, i: int):
     return apply_all(prep.scenario, list(prep.specs), [v[0] for v in values])
 
 
-@functools.lru_cache(maxsize=1)
-def _solve_jit():
-    import equinox as eqx
-
-    from quadguard.simulate import solve
-
-    return eqx.filter_jit(solve)
-
-
 def simulate_run(prep: Prepared, i: int):
-    """Run ``i`` alone with full trajectories (a :class:`~quadguard.simulate.SimulationResult`).
-    Infeasible starts are simulated too (they end at once)."""
-    import jax
+    """Run ``i`` alone with full trajectories (:func:`quadguard.simulate.simulate`,
+    whose compilation is memoised per process). Infeasible starts are simulated too
+    (they end at once)."""
+    from quadguard.simulate import simulate
 
-    from quadguard.simulate import to_result
-
-    scenario = run_scenario(prep, i)
-    t0 = time.perf_counter()
-    raw = jax.block_until_ready(_solve_jit()(scenario, prep.controller))
-    return to_result(raw, scenario, prep.controller, wall_time_s=time.perf_counter() - t0)
+    return simulate(run_scenario(prep, i), prep.controller, check=False)
 
 
 def rerun(prep: Prepared, i: int, out: Path, *, figures: bool = True, quiet: bool = False) -> dict[str, Any]:
@@ -643,35 +647,22 @@ def _stored_row(out: Path, i: int) -> dict[str, Any] | None:
 # --- command line ----------------------------------------------------------------------
 
 
-def _sweep_section(ref: str) -> dict[str, Any]:
-    """The ``[sweep]`` table of a scenario file (empty if none)."""
+def _sweep_section(ref: str) -> list[str]:
+    """The ``[sweep]`` table of a scenario file as ``PATH=DIST`` specs (none for a
+    built-in). The table maps paths to distribution strings
+    (:func:`quadguard.scenario_file.load_scenario_file` reads and flattens it), e.g.::
+
+        [sweep]
+        "attacker.p_a0[0]" = "uniform(0, 2)"
+        "plant.J*" = "uniform(0.8, 1.2)"
+    """
     path = _scenario_file(ref)
     if path is None:
-        return {}
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError:
-        return {}  # the scenario loader reports the syntax error with its location
-    section = data.get("sweep", {})
-    if not isinstance(section, dict):
-        raise SweepError(f"{path}: [sweep] must be a table")
-    allowed = {"n", "seed", "controller", "variant", "duration", "vary", "memory", "chunk_size"}
-    unknown = sorted(set(section) - allowed)
-    if unknown:
-        raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)} in [sweep]; allowed: {', '.join(sorted(allowed))}")
-    vary = section.get("vary", {})
-    if isinstance(vary, dict):
-        specs = []
-        for k, v in vary.items():
-            if not isinstance(v, str):
-                raise SweepError(f"{path}: [sweep.vary] '{k}' must be a string like \"uniform(0, 2)\"")
-            specs.append(f"{k[:-1]}*={v}" if k.endswith("*") else f"{k}={v}")
-        section = {**section, "vary": specs}
-    elif isinstance(vary, list) and all(isinstance(v, str) for v in vary):
-        section = {**section, "vary": list(vary)}
-    else:
-        raise SweepError(f"{path}: [sweep] vary must be a table PATH = \"DIST\" or a list of \"PATH=DIST\"")
-    return section
+        return []
+    from quadguard.scenario_file import load_scenario_file
+
+    table = load_scenario_file(path, check=False).sweep or {}
+    return [f"{k.strip()}={v}" for k, v in table.items()]
 
 
 def _merge_vary(file_specs: list[str], cli_specs: list[str]) -> tuple[str, ...]:
@@ -685,25 +676,18 @@ def _merge_vary(file_specs: list[str], cli_specs: list[str]) -> tuple[str, ...]:
 
 
 def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
-    """The sweep config from the command line (+ the scenario file's [sweep] section)
-    and the run options (memory, chunk_size)."""
-    section = _sweep_section(args.scenario)
-
-    def pick(name, default):
-        value = getattr(args, name)
-        return value if value is not None else section.get(name, default)
-
+    """The sweep config from the command line (its ``--vary`` specs added to, and
+    replacing, those of the scenario file's ``[sweep]`` table) and the run options."""
     config = SweepConfig(
         scenario_ref=args.scenario,
-        controller=pick("controller", "composite_barrier"),
-        variant=pick("variant", "default"),
-        n=pick("n", 100),
-        seed=pick("seed", 0),
-        vary=_merge_vary(section.get("vary", []), args.vary or []),
-        duration=pick("duration", None),
+        controller=args.controller,
+        variant=args.variant,
+        n=args.n,
+        seed=args.seed,
+        vary=_merge_vary(_sweep_section(args.scenario), args.vary or []),
+        duration=args.duration,
     )
-    options = {"memory": pick("memory", DEFAULT_MEMORY), "chunk_size": pick("chunk_size", None)}
-    return config, options
+    return config, {"memory": args.memory, "chunk_size": args.chunk_size}
 
 
 def _cmd_sweep(args) -> int:
@@ -764,18 +748,18 @@ def add_parser(subparsers) -> None:
             "PATH=DIST sets a scenario parameter to a draw, PATH*=DIST scales it by one, e.g. "
             "--vary 'attacker.p_a0[0]=uniform(0, 2)' --vary 'plant.J*=uniform(0.8, 1.2)'. "
             "Distributions: uniform(a, b), loguniform(a, b), normal(mu, sigma), choice(v, ...), "
-            "grid(a, b, n). A scenario file's [sweep] table gives defaults. See docs/sweeps.md."
+            "grid(a, b, n). A scenario file's [sweep] table (PATH = \"DIST\") adds specs. See docs/sweeps.md."
         ),
     )
     p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
-    p.add_argument("--controller", default=None, help="controller name (default composite_barrier)")
-    p.add_argument("--variant", default=None, choices=("default", "printed"), help="composite-barrier variant")
-    p.add_argument("--n", type=int, default=None, help="number of runs (default 100)")
-    p.add_argument("--seed", type=int, default=None, help="PRNG seed of the draws (default 0)")
+    p.add_argument("--controller", default="composite_barrier", help="controller name")
+    p.add_argument("--variant", default="default", choices=("default", "printed"), help="composite-barrier variant")
+    p.add_argument("--n", type=int, default=100, help="number of runs (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
     p.add_argument("--out", required=True, help="output folder (the durable store)")
     p.add_argument("--vary", action="append", metavar="PATH=DIST", help="a parameter and its distribution (repeatable)")
     p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
-    p.add_argument("--memory", default=None, help=f"memory budget of one chunk, e.g. 2GB (default {DEFAULT_MEMORY})")
+    p.add_argument("--memory", default=DEFAULT_MEMORY, help=f"memory budget of one chunk, e.g. 4GB (default {DEFAULT_MEMORY})")
     p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None, help="runs per chunk (overrides --memory)")
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")

@@ -29,19 +29,11 @@ from quadguard.simulate import MARGIN_NAMES
 
 Z95 = 1.959963984540054
 
-#: the columns summarised as distributions in the report
-DISTRIBUTION_COLUMNS = (
-    "min_safety_margin",
-    "min_upper_margin",
-    "min_lower_margin",
-    "min_d_a",
-    "final_tracking_error",
-    "final_speed_error",
-    "effort_u",
-    "effort_tau",
-    "peak_thrust",
-    "num_steps",
-)
+#: columns summarised over every feasible run (meaningful up to where a run stopped)
+MARGIN_COLUMNS = ("min_safety_margin", "min_upper_margin", "min_lower_margin", "min_d_a", "num_steps")
+#: columns summarised over completed runs only (a run that stopped early ends in a
+#: blown-up or truncated state, so its final errors and effort say nothing)
+COMPLETED_COLUMNS = ("final_tracking_error", "final_speed_error", "effort_u", "effort_tau", "peak_thrust")
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
 
 
@@ -117,6 +109,7 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
     """``report.json``'s content from the columns of ``runs.parquet``."""
     masks = classify_rows(rows)
     n_feasible = int(masks["feasible"].sum())
+    completed = np.asarray(rows["status"], dtype=object) == "completed"
     rates = {}
     for key in ("safety", "performance", "not_completed"):
         k = int(masks[key].sum())
@@ -147,7 +140,14 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
         "violated_constraint_counts": {
             k: int(np.sum(constraint == k)) for k in list(MARGIN_NAMES) + ["non_finite"] if np.any(constraint == k)
         },
-        "distributions": {c: _stats(np.asarray(rows[c])[masks["feasible"]]) for c in DISTRIBUTION_COLUMNS if c in rows},
+        "distributions": {
+            **{c: _stats(np.asarray(rows[c])[masks["feasible"]]) for c in MARGIN_COLUMNS},
+            **{c: _stats(np.asarray(rows[c])[completed]) for c in COMPLETED_COLUMNS},
+        },
+        "distributions_over": {
+            **{c: "feasible runs" for c in MARGIN_COLUMNS},
+            **{c: "completed runs" for c in COMPLETED_COLUMNS},
+        },
         "influence_on_min_safety_margin": {c: influence[c] for c in parameter_columns},
         "most_influential_parameter": ranked[0] if ranked else None,
         "worst_runs": worst,
@@ -189,19 +189,23 @@ def markdown(report: dict[str, Any], figures: list[str]) -> str:
         "",
         "Endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["status_counts"].items())) + ".",
         "",
-        "## Distributions (feasible runs)",
+        "## Distributions",
         "",
-        "| metric | mean | min | 5% | 50% | 95% | max |",
-        "|---|---|---|---|---|---|---|",
+        "Min margins over every feasible run (up to where it stopped); final errors, effort and "
+        "peak thrust over completed runs only.",
+        "",
+        "| metric | over | runs | mean | min | 5% | 50% | 95% | max |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, st in report["distributions"].items():
+        over = report["distributions_over"][name]
         if not st.get("count"):
-            lines.append(f"| {name} | - | - | - | - | - | - |")
+            lines.append(f"| {name} | {over} | 0 | - | - | - | - | - | - |")
             continue
         q = st["quantiles"]
         lines.append(
-            f"| {name} | {st['mean']:.4g} | {q['0']:.4g} | {q['0.05']:.4g} | {q['0.5']:.4g} | "
-            f"{q['0.95']:.4g} | {q['1']:.4g} |"
+            f"| {name} | {over} | {st['count']} | {st['mean']:.4g} | {q['0']:.4g} | {q['0.05']:.4g} | "
+            f"{q['0.5']:.4g} | {q['0.95']:.4g} | {q['1']:.4g} |"
         )
     infl = report["influence_on_min_safety_margin"]
     if infl:

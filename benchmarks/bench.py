@@ -1,0 +1,368 @@
+"""quadguard benchmarks: ``make bench`` (``python benchmarks/bench.py --out bench.json``).
+
+Measures, on this machine and with the default solver settings (never loosened for
+speed):
+
+* ``compile_cold_s`` / ``compile_warm_s`` - the compile time ``quadguard run`` reports
+  for the paper scenario in a fresh process, first with an empty persistent
+  compilation cache, then with the cache the first process filled.
+* ``paper_run_wall_s`` / ``paper_realtime_factor`` - the integration of the 20-s paper
+  run after compilation (best of the in-process repeats), and simulated seconds per
+  wall second.
+* ``profile`` - where the paper run's time goes: solver steps (accepted, rejected),
+  the cost of one closed-loop right-hand-side evaluation, the share of the wall time
+  the RHS evaluations explain, and the trace/lower vs XLA-compile split.
+* ``sweep_runs_per_s`` - throughput of the batched sweep program at batch sizes 1, 64
+  and 1024 on the paper scenario with randomised attacker starts and disturbance
+  amplitudes, over ``sweep_horizon_s`` (2 s by default: see the notes), excluding
+  compilation, with the lockstep efficiency (mean / max solver steps in a batch).
+* ``sweep_1000_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the same
+  horizon in a fresh process (cold compilation cache), with its compile / compute /
+  report split and its peak RSS.
+* ``sweep_full_horizon`` - the batched program over the full 20-s horizon at a small
+  batch, the measured rate and (labelled as such) what it implies for 1000 runs.
+* ``peak_rss_mb`` - the largest resident set of this process and its children.
+
+Prints a table and writes the same numbers, the machine description and notes to
+``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+VARY = (
+    "attacker.p_a0[0]=uniform(0, 2)",
+    "attacker.p_a0[1]=uniform(-2, 0)",
+    "attacker.p_a0[2]=uniform(9, 11)",
+    "plant.N1.amplitude=uniform(0, 0.3)",
+    "plant.N2.amplitude=uniform(0, 0.3)",
+)
+TARGETS = {
+    "paper_run_wall_s": ("<=", 1.0),
+    "compile_warm_s": ("<", 5.0),
+    "sweep_1000_wall_s": ("<=", 60.0),
+    "peak_rss_mb": ("<", 4096.0),
+}
+
+
+def machine() -> dict:
+    info = {"nproc": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu_model"] = line.split(":", 1)[1].strip()
+                break
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                info["ram_gb"] = round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        pass
+    import jax
+
+    info["jax"] = jax.__version__
+    info["jax_devices"] = [str(d) for d in jax.devices()]
+    info["load_average_at_start"] = list(os.getloadavg())
+    return info
+
+
+def run_child(cmd: list[str], env: dict) -> dict:
+    """Run ``cmd``; its wall time, exit code, output tail and peak RSS (os.wait4)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return {
+        "wall_s": time.perf_counter() - t0,
+        "rc": proc.returncode,
+        "peak_rss_mb": usage.ru_maxrss / 1024,
+        "tail": out[-2000:],
+    }
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "quadguard.cli", *args]
+
+
+def bench_compile(tmp: Path, env: dict) -> dict:
+    """Cold and warm `quadguard run` of the paper scenario in fresh processes."""
+    res = {}
+    for kind in ("cold", "warm"):
+        out = tmp / f"run-{kind}"
+        child = run_child(cli("run", "--scenario", "paper", "--out", str(out), "--no-figures"), env)
+        if child["rc"] != 0:
+            raise SystemExit(f"quadguard run ({kind}) failed:\n{child['tail']}")
+        summ = json.loads((out / "summary.json").read_text())
+        res[kind] = {
+            "compile_s": summ["compile_time_s"],
+            "integration_wall_s": summ["wall_time_s"],
+            "process_wall_s": child["wall_s"],
+            "peak_rss_mb": child["peak_rss_mb"],
+            "num_steps": summ["solver"]["num_steps"],
+            "status": summ["status"],
+        }
+    return res
+
+
+def bench_profile(repeats: int = 3) -> dict:
+    """In-process: compile split, repeated paper runs, the cost of one RHS evaluation."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from quadguard import scenarios
+    from quadguard.controllers import CompositeBarrier
+    from quadguard.simulate import closed_loop_vector_field, initial_state, solve
+
+    sc, ctrl = scenarios.paper(), CompositeBarrier()
+    fn = eqx.filter_jit(solve)
+    t0 = time.perf_counter()
+    lowered = fn.lower(sc, ctrl)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    walls, raw = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        raw = jax.block_until_ready(compiled(sc, ctrl))
+        walls.append(time.perf_counter() - t)
+    steps, acc, rej = int(raw.num_steps), int(raw.num_accepted_steps), int(raw.num_rejected_steps)
+
+    # one RHS evaluation, timed inside a compiled loop (no dispatch overhead)
+    y0 = initial_state(sc, ctrl)
+    n_eval = 2000
+
+    @eqx.filter_jit
+    def many(y):
+        def body(k, acc):
+            dy = closed_loop_vector_field(k * 1e-4, y, (sc, ctrl))
+            return acc + dy.plant.p[0]
+
+        return jax.lax.fori_loop(0, n_eval, body, jnp.zeros(()))
+
+    jax.block_until_ready(many(y0))
+    t = time.perf_counter()
+    jax.block_until_ready(many(y0))
+    rhs_us = (time.perf_counter() - t) / n_eval * 1e6
+    # Tsit5 has 7 stages with first-same-as-last: 6 new evaluations per step
+    evals = 6 * steps
+    best = min(walls)
+    return {
+        "trace_and_lower_s": t1 - t0,
+        "xla_compile_s": t2 - t1,
+        "integration_wall_s": walls,
+        "integration_wall_best_s": best,
+        "num_steps": steps,
+        "num_accepted_steps": acc,
+        "num_rejected_steps": rej,
+        "rhs_eval_us": rhs_us,
+        "rhs_evals_estimated": evals,
+        "share_of_wall_in_rhs": evals * rhs_us * 1e-6 / best,
+        "wall_per_step_us": best / steps * 1e6,
+        "status_code": int(raw.result),
+    }
+
+
+def bench_sweep(horizon: float, batches: list[int], seed: int = 0) -> dict:
+    """Throughput of the batched sweep program (excluding compilation)."""
+    import jax
+
+    from quadguard.sweep import SweepConfig, prepare
+    from quadguard.sweep_batch import make_batch_fn
+    from quadguard.sweep_params import sample
+
+    prep = prepare(SweepConfig(scenario_ref="paper", n=max(batches), seed=seed, vary=VARY, duration=horizon))
+    out = {}
+    for B in batches:
+        fn = make_batch_fn(prep.scenario, prep.controller, prep.specs)
+        idx = np.arange(B)
+        vals = [np.asarray(v) for v in sample(list(prep.specs), seed, idx)]
+        t0 = time.perf_counter()
+        compiled = fn.lower(idx, vals).compile()
+        compile_s = time.perf_counter() - t0
+        calls = 16 if B == 1 else 1
+        steps_max, steps_mean, t_run = [], [], 0.0
+        for c in range(calls):
+            idx_c = idx + c * B
+            vals_c = [np.asarray(v) for v in sample(list(prep.specs), seed, idx_c)]
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(compiled(idx_c, vals_c))
+            t_run += time.perf_counter() - t0
+            steps = np.asarray(res["num_steps"])
+            steps_max.append(int(steps.max()))
+            steps_mean.append(float(steps.mean()))
+        out[str(B)] = {
+            "runs_per_s": B * calls / t_run,
+            "wall_s": t_run,
+            "runs": B * calls,
+            "compile_s": compile_s,
+            "max_steps_in_batch": max(steps_max),
+            "mean_steps": float(np.mean(steps_mean)),
+            "lockstep_efficiency": float(np.mean(steps_mean) / np.mean(steps_max)),
+        }
+    return out
+
+
+def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int = 1000) -> dict:
+    """The whole `quadguard sweep` command in a fresh process with a cold cache."""
+    cache = tmp / "cache-sweep"
+    env = {**env, "QUADGUARD_CACHE_DIR": str(cache)}
+    out = tmp / "sweep-1000"
+    args = ["sweep", "--scenario", "paper", "--duration", str(horizon), "--n", str(n), "--seed", "0",
+            "--out", str(out), "--quiet"]
+    for v in VARY:
+        args += ["--vary", v]
+    child = run_child(cli(*args), env)
+    if child["rc"] != 0:
+        raise SystemExit(f"quadguard sweep failed:\n{child['tail']}")
+    report = json.loads((out / "report.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())
+    return {
+        "wall_s": child["wall_s"],
+        "peak_rss_mb": child["peak_rss_mb"],
+        "chunk_size": manifest["chunk_size"],
+        "timing": report.get("timing"),
+        "rates": {k: v["rate"] for k, v in report["rates"].items()},
+        "status_counts": report["status_counts"],
+    }
+
+
+def bench_full_horizon(batch: int) -> dict:
+    """The batched program over the paper's full 20-s horizon at one small batch."""
+    return bench_sweep(20.0, [batch])[str(batch)]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="bench.json")
+    parser.add_argument("--sweep-horizon", type=float, default=2.0, help="horizon of the sweep benchmarks, s")
+    parser.add_argument("--full-horizon-batch", type=int, default=8, help="batch of the 20-s sweep measurement (0: skip)")
+    parser.add_argument("--batches", default="1,64,1024")
+    args = parser.parse_args(argv)
+
+    import quadguard  # noqa: F401  (x64)
+
+    t_start = time.perf_counter()
+    result: dict = {"machine": machine()}
+    with tempfile.TemporaryDirectory(prefix="quadguard-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        env = {**os.environ, "QUADGUARD_CACHE_DIR": str(tmp / "cache-run"), "MPLBACKEND": "Agg"}
+        print("compile (cold, warm) ...", flush=True)
+        comp = bench_compile(tmp, env)
+        print("paper run profile ...", flush=True)
+        prof = bench_profile()
+        print("sweep throughput ...", flush=True)
+        batches = [int(b) for b in args.batches.split(",")]
+        sweep = bench_sweep(args.sweep_horizon, batches)
+        print("sweep of 1000 runs (CLI) ...", flush=True)
+        s1000 = bench_sweep_cli(tmp, env, args.sweep_horizon)
+        full = None
+        if args.full_horizon_batch > 0:
+            print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
+            full = bench_full_horizon(args.full_horizon_batch)
+    self_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    child_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    duration = 20.0
+    result.update(
+        {
+            "compile_cold_s": comp["cold"]["compile_s"],
+            "compile_warm_s": comp["warm"]["compile_s"],
+            "paper_run_wall_s": prof["integration_wall_best_s"],
+            "paper_realtime_factor": duration / prof["integration_wall_best_s"],
+            "sweep_horizon_s": args.sweep_horizon,
+            "sweep_runs_per_s": {b: v["runs_per_s"] for b, v in sweep.items()},
+            "sweep_1000_wall_s": s1000["wall_s"],
+            "sweep_1000_peak_rss_mb": s1000["peak_rss_mb"],
+            "peak_rss_mb": max(self_rss, child_rss),
+            "details": {
+                "compile": comp,
+                "profile": prof,
+                "sweep": sweep,
+                "sweep_1000": s1000,
+                "sweep_full_horizon": (
+                    None
+                    if full is None
+                    else {
+                        "batch": args.full_horizon_batch,
+                        **full,
+                        "implied_1000_run_wall_s_extrapolated": 1000 / full["runs_per_s"],
+                    }
+                ),
+            },
+            "bench_wall_s": time.perf_counter() - t_start,
+        }
+    )
+    result["load_average_at_end"] = list(os.getloadavg())
+    checks = {}
+    for key, (op, limit) in TARGETS.items():
+        value = result[key]
+        checks[key] = {"value": value, "target": f"{op} {limit}", "met": value <= limit if op == "<=" else value < limit}
+    result["targets"] = checks
+    result["notes"] = [
+        "solver settings: the defaults (Tsit5, rtol 1e-7, atol 1e-9); tests/test_accuracy.py checks them "
+        "against a 100x tighter run",
+        f"sweep_runs_per_s and sweep_1000_wall_s use a {args.sweep_horizon:g}-s horizon of the paper scenario, "
+        "not its 20 s; the full-horizon figure is details.sweep_full_horizon (measured at a small batch; its "
+        "1000-run time is an extrapolation, labelled so)",
+        "paper_realtime_factor = simulated seconds per wall second of integration (after compilation)",
+        "compile_*_s is the solve compile that `quadguard run` reports (summary.json compile_time_s)",
+        "peak_rss_mb: the largest resident set of the benchmark process and of each child process",
+        "the machine is shared: see machine.load_average_at_start / load_average_at_end",
+    ]
+    from quadguard import io
+
+    io.write_json(Path(args.out), result)
+    print_table(result)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def print_table(r: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    m = r["machine"]
+    t = Table(title=f"quadguard bench - {m.get('cpu_model', '?')}, {m['nproc']} cores, {m.get('ram_gb', '?')} GB")
+    t.add_column("measure")
+    t.add_column("value", justify="right")
+    t.add_column("target")
+    tg = r["targets"]
+
+    def row(label, key, fmt="{:.3g}"):
+        target = tg.get(key)
+        mark = "" if target is None else f"{target['target']} {'met' if target['met'] else 'NOT met'}"
+        t.add_row(label, fmt.format(r[key]), mark)
+
+    row("compile, cold (s)", "compile_cold_s")
+    row("compile, warm cache (s)", "compile_warm_s")
+    row("paper run wall after compile (s)", "paper_run_wall_s")
+    row("paper real-time factor", "paper_realtime_factor")
+    for b, v in r["sweep_runs_per_s"].items():
+        t.add_row(f"sweep runs/s, batch {b} ({r['sweep_horizon_s']:g}-s horizon)", f"{v:.3g}", "")
+    row(f"sweep of 1000 runs, wall ({r['sweep_horizon_s']:g}-s horizon) (s)", "sweep_1000_wall_s")
+    full = r["details"]["sweep_full_horizon"]
+    if full:
+        t.add_row(f"sweep runs/s, batch {full['batch']}, 20-s horizon", f"{full['runs_per_s']:.3g}", "")
+        t.add_row("  -> 1000 runs at 20 s (extrapolated, s)", f"{full['implied_1000_run_wall_s_extrapolated']:.3g}", "")
+    row("peak RSS (MB)", "peak_rss_mb", "{:.0f}")
+    p = r["details"]["profile"]
+    t.add_row("paper run: steps (rejected)", f"{p['num_steps']} ({p['num_rejected_steps']})", "")
+    t.add_row("paper run: one RHS evaluation (us)", f"{p['rhs_eval_us']:.3g}", "")
+    t.add_row("paper run: share of wall in RHS", f"{p['share_of_wall_in_rhs']:.2f}", "")
+    Console().print(t)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
