@@ -65,3 +65,51 @@ class AbstractController(eqx.Module):
         self, t: Scalar, plant: PlantState, p_a: Vec3, state: PyTree, knowledge: Knowledge
     ) -> ControlOutput:
         """The control law at time t."""
+
+
+# --- what every controller shares: the attitude stage and the filter start ----------
+
+
+class AttitudeStage(NamedTuple):
+    """The thrust/attitude part shared by every position controller."""
+
+    F: Scalar
+    Theta_d: Vec3
+    tau: Vec3
+    state_dot: Any  # AttitudeState derivative
+    signals: dict[str, Any]
+
+
+def attitude_stage(loop, t: Scalar, u: Vec3, plant: PlantState, state, knowledge: Knowledge) -> AttitudeStage:
+    """Eqs (57)-(59) on the thrust vector ``u``, then the attitude loop ``loop``
+    (an :class:`~quadguard.attitude.AttitudeLoop`) on ``state`` (its AttitudeState)."""
+    from quadguard.attitude import extract_attitude
+
+    design = knowledge.design
+    cmd = extract_attitude(u, knowledge.mission.psi_d(t))
+    att, att_dot = loop(plant.Theta, plant.omega, cmd.Theta_d, state, design.attitude, design.eps_r)
+    signals = {
+        "u3": u[2],
+        "rho_J_hat": state.rho_J_hat,
+        "mu_J_hat": state.mu_J_hat,
+        "z_Theta": att.z_Theta,
+        "Theta_ref": att.Theta_ref,
+    }
+    return AttitudeStage(F=cmd.F, Theta_d=cmd.Theta_d, tau=att.tau, state_dot=att_dot, signals=signals)
+
+
+def initial_plant(scenario: Scenario) -> PlantState:
+    ic = scenario.initial
+    return PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
+
+
+def start_command_filter(controller: AbstractController, scenario: Scenario, state: PyTree) -> PyTree:
+    """Set the command filter of ``state.attitude`` on the first desired attitude.
+
+    u(0) does not depend on the filter state, so one evaluation of the law at t = 0
+    gives Theta_d(0)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    out = controller(jnp.asarray(0.0), initial_plant(scenario), scenario.attacker.p_a0, state, scenario.knowledge)
+    return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)

@@ -76,8 +76,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState, extract_attitude
-from quadguard.controllers.base import AbstractController, ControlOutput
+from quadguard.attitude import AttitudeLoop, AttitudeState
+from quadguard.controllers.base import (
+    AbstractController,
+    ControlOutput,
+    attitude_stage,
+    start_command_filter,
+)
 from quadguard.dynamics import E_Z, PlantState
 from quadguard.errors import QuadguardError
 from quadguard.scenario import Knowledge, Scenario, initial_path_speed
@@ -286,9 +291,7 @@ class CBFQP(AbstractController):
             a_a_hat=jnp.zeros(3),
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
         )
-        plant0 = PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
-        out = self(jnp.asarray(0.0), plant0, scenario.attacker.p_a0, state, scenario.knowledge)
-        return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)
+        return start_command_filter(self, scenario, state)
 
     def __call__(
         self,
@@ -317,21 +320,17 @@ class CBFQP(AbstractController):
         qp = project_box_halfspace(u_nom, row.a, row.b, lo, hi)
         u = qp.u
 
-        cmd = extract_attitude(u, mission.psi_d(t))
-        att, att_dot = self.attitude(
-            plant.Theta, plant.omega, cmd.Theta_d, state.attitude, design.attitude, design.eps_r
-        )
+        att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
         state_dot = CBFQPState(
             s=sdot,
             sdot=sddot,
             p_a_hat=p_a_hat_dot,
             v_a_hat=v_a_hat_dot,
             a_a_hat=a_a_hat_dot,
-            attitude=att_dot,
+            attitude=att.state_dot,
         )
         as_float = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         signals = {
-            "u3": u[2],
             "u_nom": u_nom,
             "filter_change": jnp.linalg.norm(u - u_nom),
             "h": row.h,
@@ -344,16 +343,13 @@ class CBFQP(AbstractController):
             "qp_infeasible": as_float(qp.infeasible),
             "v_a_hat": state.v_a_hat,
             "a_a_hat": state.a_a_hat,
-            "rho_J_hat": state.attitude.rho_J_hat,
-            "mu_J_hat": state.attitude.mu_J_hat,
-            "z_Theta": att.z_Theta,
-            "Theta_ref": att.Theta_ref,
+            **att.signals,
         }
         return ControlOutput(
-            F=cmd.F,
+            F=att.F,
             tau=att.tau,
             u=u,
-            Theta_d=cmd.Theta_d,
+            Theta_d=att.Theta_d,
             s=s,
             sdot=sdot,
             v_d=v_d,

@@ -45,9 +45,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState, extract_attitude, robust_gain
+from quadguard.attitude import AttitudeLoop, AttitudeState, robust_gain
 from quadguard.barrier import barrier_gradients, eta_a, eta_e, geometry
-from quadguard.controllers.base import AbstractController, ControlOutput
+from quadguard.controllers.base import (
+    AbstractController,
+    ControlOutput,
+    attitude_stage,
+    start_command_filter,
+)
 from quadguard.dynamics import E_Z, PlantState
 from quadguard.scenario import Knowledge, Scenario, initial_path_speed
 
@@ -167,11 +172,7 @@ class CompositeBarrier(AbstractController):
             mu_m_hat=ic.mu_m_hat0,
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
         )
-        # Start the command filter on the first desired attitude (u(0) does not
-        # depend on the filter state).
-        plant0 = PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
-        out = self(jnp.asarray(0.0), plant0, scenario.attacker.p_a0, state, scenario.knowledge)
-        return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)
+        return start_command_filter(self, scenario, state)
 
     def __call__(
         self,
@@ -253,13 +254,10 @@ class CompositeBarrier(AbstractController):
         )
 
         # Steps 3-4: attitude extraction and attitude loop
-        cmd = extract_attitude(u, mission.psi_d(t))
-        att, att_dot = self.attitude(
-            plant.Theta, plant.omega, cmd.Theta_d, state.attitude, design.attitude, eps_r
-        )
+        att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
 
         state_dot = CompositeBarrierState(
-            s=sdot, sdot=sddot, W_hat=W_dot, delta_hat=delta_dot, mu_m_hat=mu_m_dot, attitude=att_dot
+            s=sdot, sdot=sddot, W_hat=W_dot, delta_hat=delta_dot, mu_m_hat=mu_m_dot, attitude=att.state_dot
         )
         signals = {
             "eta_e": sf.eta_e,
@@ -272,20 +270,16 @@ class CompositeBarrier(AbstractController):
             "alpha_v_norm": jnp.linalg.norm(alpha_v),
             "z_v_norm": jnp.linalg.norm(z_v),
             "z_s": z_s,
-            "u3": u[2],
             "delta_hat": delta_hat,
             "mu_m_hat": state.mu_m_hat,
-            "rho_J_hat": state.attitude.rho_J_hat,
-            "mu_J_hat": state.attitude.mu_J_hat,
             "va_hat": va_hat,
-            "z_Theta": att.z_Theta,
-            "Theta_ref": att.Theta_ref,
+            **att.signals,
         }
         return ControlOutput(
-            F=cmd.F,
+            F=att.F,
             tau=att.tau,
             u=u,
-            Theta_d=cmd.Theta_d,
+            Theta_d=att.Theta_d,
             s=s,
             sdot=sdot,
             v_d=v_d,

@@ -49,8 +49,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState, extract_attitude
-from quadguard.controllers.base import AbstractController, ControlOutput
+from quadguard.attitude import AttitudeLoop, AttitudeState
+from quadguard.controllers.base import (
+    AbstractController,
+    ControlOutput,
+    attitude_stage,
+    start_command_filter,
+)
 from quadguard.dynamics import E_Z, PlantState
 from quadguard.errors import QuadguardError
 from quadguard.scenario import Knowledge, Scenario, initial_path_speed
@@ -136,9 +141,7 @@ class PotentialField(AbstractController):
             sdot=initial_path_speed(scenario),
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
         )
-        plant0 = PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
-        out = self(jnp.asarray(0.0), plant0, scenario.attacker.p_a0, state, scenario.knowledge)
-        return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)
+        return start_command_filter(self, scenario, state)
 
     def __call__(
         self,
@@ -160,25 +163,18 @@ class PotentialField(AbstractController):
         # the path parameter follows v_d: leading term of the timing law (27)
         sddot = -design.position.K_s * (sdot - v_d)
 
-        cmd = extract_attitude(u, mission.psi_d(t))
-        att, att_dot = self.attitude(
-            plant.Theta, plant.omega, cmd.Theta_d, state.attitude, design.attitude, design.eps_r
-        )
-        state_dot = PotentialFieldState(s=sdot, sdot=sddot, attitude=att_dot)
+        att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
+        state_dot = PotentialFieldState(s=sdot, sdot=sddot, attitude=att.state_dot)
         signals = {
-            "u3": u[2],
             "a_att_norm": jnp.linalg.norm(a_att),
             "a_rep_norm": jnp.linalg.norm(a_rep),
-            "rho_J_hat": state.attitude.rho_J_hat,
-            "mu_J_hat": state.attitude.mu_J_hat,
-            "z_Theta": att.z_Theta,
-            "Theta_ref": att.Theta_ref,
+            **att.signals,
         }
         return ControlOutput(
-            F=cmd.F,
+            F=att.F,
             tau=att.tau,
             u=u,
-            Theta_d=cmd.Theta_d,
+            Theta_d=att.Theta_d,
             s=s,
             sdot=sdot,
             v_d=v_d,
