@@ -34,7 +34,6 @@ import difflib
 import math
 import sys
 import tomllib
-import types
 import typing
 import warnings
 from collections.abc import Mapping
@@ -522,10 +521,6 @@ def _single_line(text: str) -> str:
 # --- building a Scenario ----------------------------------------------------------
 
 
-def _located(exc: ExpressionError, field: str, source: str) -> ExpressionError:
-    return exc.located(field=field if not exc.field else exc.field, source=source)
-
-
 def _compile_fields(table: ScenarioTable, source: str) -> dict[str, Any]:
     params = dict(table.params)
     mi, pl, at = table.mission, table.plant, table.attacker
@@ -619,8 +614,6 @@ def _check_finite_at_start(sc: Scenario, source: str) -> None:
             jac = jax.jacfwd(fn, argnums=tuple(range(len(args))))(*args)
             if not all(np.all(np.isfinite(np.asarray(j))) for j in jax.tree_util.tree_leaves(jac)):
                 raise ScenarioError(f"{source}: field {field}: its derivative is not finite {at}; allowed: {allowed}")
-    if sc.initial.sdot0 is None:
-        pass  # sdot(0) = v_d(s0, d_a0), checked finite above
 
 
 def _feasibility_problems(feas: Feasibility) -> list[str]:

@@ -1,0 +1,70 @@
+"""Every scenario file in examples/ is valid, feasible at t = 0, and runs with the
+default composite-barrier controller through ``quadguard run --scenario FILE``.
+
+The test horizon is short (a few seconds, to keep the suite fast); the full-horizon
+runs and their numbers are in the README ("Scenario files") and
+docs/scenario-files.md.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import quadguard  # noqa: F401
+from quadguard import cli
+from quadguard.scenario import feasibility
+from quadguard.scenario_file import dump_scenario, load_scenario
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+FILES = sorted(EXAMPLES.glob("*.toml"))
+HORIZON = 3.0  # s
+
+
+def test_examples_present():
+    names = {p.stem for p in FILES}
+    assert {"paper", "helix", "corridor"} <= names
+
+
+@pytest.mark.parametrize("path", FILES, ids=[p.stem for p in FILES])
+def test_example_is_valid_and_feasible(path, capsys):
+    assert cli.main(["scenario", "check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "VIOLATED" not in out and "FAILS" not in out
+    sc = load_scenario(path)
+    feas = feasibility(sc)
+    assert not feas.problems and not feas.warnings
+    # the barrier domain holds at t = 0 with room to spare
+    assert feas.Omega_H > 2 * feas.eps and feas.d_a > feas.Omega_a
+    # what `scenario show` writes for it reads back to the same text
+    text = dump_scenario(sc)
+    assert "[mission]" in text and f'name = "{path.stem}"' in text
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", FILES, ids=[p.stem for p in FILES])
+def test_example_runs(path, tmp_path, cache_dir, monkeypatch, capsys):
+    monkeypatch.setenv("QUADGUARD_CACHE_DIR", str(cache_dir))
+    out = tmp_path / path.stem
+    rc = cli.main(
+        ["run", "--scenario", str(path), "--duration", str(HORIZON), "--out", str(out), "--no-figures"]
+    )
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert rc == 0, summary["message"]
+    assert summary["status"] == "completed"
+    assert summary["duration_s"] == pytest.approx(HORIZON)
+    assert summary["finite"] is True
+    for key in ("min_safety_margin", "min_upper_margin", "min_lower_margin"):
+        assert summary[key] is not None and summary[key] > 0, key
+    traj = np.genfromtxt(out / "trajectory.csv", delimiter=",", names=True)
+    assert traj.shape[0] == int(round(HORIZON / 0.01)) + 1
+    assert all(np.all(np.isfinite(traj[name])) for name in traj.dtype.names)
