@@ -172,6 +172,15 @@ def test_sweep_table_is_returned_flat(tmp_path, paper_text):
     assert load_scenario_file(EXAMPLES / "paper.toml").sweep is None
 
 
+def test_numbers_are_constant_expressions(tmp_path, paper_text):
+    text = _edit(paper_text, 'psi_d = "0"', "psi_d = 0.25")
+    text = _edit(text, 'N2 = ["0.02*cos(0.1*t)", "0.02*cos(0.2*t)", "0.15*cos(0.2*t)"]', "N2 = [0, 0.5, -1]")
+    sc = load_scenario(_write(tmp_path, text))
+    assert float(sc.mission.psi_d(3.0)) == 0.25
+    np.testing.assert_array_equal(np.asarray(sc.plant.N2(1.0)), [0.0, 0.5, -1.0])
+    assert 'psi_d = "0.25"' in dump_scenario(sc)
+
+
 def test_build_scenario_from_dict(paper_text):
     import tomllib
 
@@ -212,7 +221,8 @@ BAD_EDITS = [
     ("missing-section", "[plant]  # the true vehicle; J, N1, N2 unknown to the controller\n", "[plant_notes]\n", ["unknown key 'plant_notes'", "did you mean 'plant'"]),
     ("wrong-type", "m = 4.0  # kg", 'm = "4"', ["field plant.m", "expected a number, got the string '4'", "> 0"]),
     ("wrong-type-bool", "eps = 0.05", "eps = true", ["field mission.eps", "expected a number, got the boolean true"]),
-    ("wrong-type-expr", 'psi_d = "0"', "psi_d = 0", ["field mission.psi_d", "expected a string"]),
+    ("wrong-type-expr", 'psi_d = "0"', "psi_d = true", ["field mission.psi_d", "expected a string, got the boolean true"]),
+    ("wrong-type-expr-list", 'psi_d = "0"', 'psi_d = ["t"]', ["field mission.psi_d", "expected a string, got a list"]),
     ("wrong-length", "p_a0 = [1.0, -1.0, 10.0]", "p_a0 = [1.0, -1.0]", ["field attacker.p_a0", "a list of 3"]),
     ("typo", "K_e = 0.4", "K_ee = 0.4", ["field design.position.K_ee", "unknown key 'K_ee'", "did you mean 'K_e'"]),
     ("typo-case", "K_Theta = 0.95", "k_theta = 0.95", ["unknown key 'k_theta'", "did you mean 'K_Theta'"]),

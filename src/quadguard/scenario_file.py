@@ -38,12 +38,12 @@ import typing
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from quadguard.attacker import PaperAttackerLaw, PursuitAttackerLaw
@@ -72,6 +72,7 @@ from quadguard.scenario import (
     Plant,
     PositionGains,
     Scenario,
+    SolverName,
     SolverSettings,
     feasibility,
 )
@@ -119,7 +120,16 @@ NonNegative = _num("a finite number >= 0", ge=0)
 Vec3 = Annotated[
     list[Finite], Field(min_length=3, max_length=3, description="a list of 3 finite numbers")
 ]
-ExprText = Annotated[str, Field(max_length=2000)]
+
+
+def _number_as_text(x):
+    """A finite number where an expression is expected is the constant expression."""
+    if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x):
+        return repr(x)
+    return x
+
+
+ExprText = Annotated[str, BeforeValidator(_number_as_text), Field(max_length=2000)]
 
 
 def _expr(variables: tuple[str, ...]) -> Any:
@@ -277,16 +287,23 @@ class InitialTable(_Table):
         return Theta0
 
 
-class SolverTable(_Table):
-    """``[solver]``: the ODE solver and its step-size control."""
+_SOLVER_DEFAULTS = SolverSettings()
 
-    solver: Literal["Tsit5", "Dopri5", "Dopri8", "Kvaerno5"] = "Tsit5"
-    rtol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False, description="a number in (0, 1)")] = 1e-7
-    atol: Positive = 1e-9
-    dt0: Positive = 1e-4
-    max_steps: Annotated[int, Field(gt=0, le=100_000_000, description="an integer in 1 .. 10^8")] = 1_000_000
-    dtmin: Positive = 1e-9
-    save_dt: Positive = 0.01
+
+class SolverTable(_Table):
+    """``[solver]``: the ODE solver and its step-size control (defaults: ``SolverSettings()``)."""
+
+    solver: SolverName = _SOLVER_DEFAULTS.solver
+    rtol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False, description="a number in (0, 1)")] = (
+        _SOLVER_DEFAULTS.rtol
+    )
+    atol: Positive = _SOLVER_DEFAULTS.atol
+    dt0: Positive = _SOLVER_DEFAULTS.dt0
+    max_steps: Annotated[int, Field(gt=0, le=100_000_000, description="an integer in 1 .. 10^8")] = (
+        _SOLVER_DEFAULTS.max_steps
+    )
+    dtmin: Positive = _SOLVER_DEFAULTS.dtmin
+    save_dt: Positive = _SOLVER_DEFAULTS.save_dt
 
     @model_validator(mode="after")
     def _steps(self):
