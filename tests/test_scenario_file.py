@@ -170,6 +170,16 @@ def test_sweep_table_is_returned_flat(tmp_path, paper_text):
     loaded = load_scenario_file(_write(tmp_path, text))
     assert loaded.sweep == {"plant.m": "uniform(3.5, 4.5)", "design.position.K_e": "choice(0.3, 0.4)"}
     assert load_scenario_file(EXAMPLES / "paper.toml").sweep is None
+    # dump writes the table back, and show prints it
+    again = load_scenario_file(_write(tmp_path, dump_scenario(loaded.scenario, loaded.sweep), "again.toml"))
+    assert again.sweep == loaded.sweep
+
+
+def test_default_name_is_a_valid_name(tmp_path, paper_text):
+    path = _write(tmp_path, _edit(paper_text, 'name = "paper"\n', ""), "my run (2).toml")
+    sc = load_scenario(path)
+    assert sc.name == "my_run__2_"
+    assert load_scenario(_write(tmp_path, dump_scenario(sc), "x.toml")).name == sc.name
 
 
 def test_numbers_are_constant_expressions(tmp_path, paper_text):

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import sys
 import tomllib
 import typing
@@ -727,7 +728,8 @@ def load_scenario_file(path: str | Path, *, check: bool = True) -> ScenarioFile:
     """
     path = Path(path)
     data = _read_toml(path)
-    sc, sweep = build_scenario(data, str(path), check=check, default_name=path.stem)
+    default_name = re.sub(r"[^A-Za-z0-9_.-]", "_", path.stem)[:100] or "scenario"
+    sc, sweep = build_scenario(data, str(path), check=check, default_name=default_name)
     return ScenarioFile(sc, sweep)
 
 
@@ -861,9 +863,11 @@ def _sources(fn, what: str, n: int) -> tuple[str, ...]:
     return out
 
 
-def dump_scenario(scenario: Scenario) -> str:
+def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) -> str:
     """The scenario as scenario-file text (TOML); :func:`load_scenario` reads it back
-    to the same scenario. Floats are written with ``repr`` (exact).
+    to the same scenario. Floats are written with ``repr`` (exact). ``sweep`` (PATH ->
+    distribution text, as :func:`load_scenario_file` returns it) is written as the
+    ``[sweep]`` table.
 
     Raises:
         ScenarioError: a function of the scenario has no expression text (a plain
@@ -959,6 +963,9 @@ def dump_scenario(scenario: Scenario) -> str:
             f"z_min = {f(c.z_min, w + '.z_min')}",
             f"z_max = {f(c.z_max, w + '.z_max')}",
         ]
+    if sweep:
+        L += ["", "[sweep]  # PATH = distribution (quadguard sweep)"]
+        L += [f"{_toml_str(k)} = {_toml_str(v)}" for k, v in sweep.items()]
     return "\n".join(L) + "\n"
 
 
@@ -1010,8 +1017,12 @@ def _cmd_check(args) -> int:
 def _cmd_show(args) -> int:
     from quadguard import scenarios
 
-    sc = scenarios.load(args.scenario)
-    sys.stdout.write(dump_scenario(sc))
+    path = Path(args.scenario)
+    if args.scenario not in scenarios.BUILTIN and (path.suffix.lower() == ".toml" or path.exists()):
+        sc, sweep = load_scenario_file(path)
+    else:
+        sc, sweep = scenarios.load(args.scenario), None
+    sys.stdout.write(dump_scenario(sc, sweep))
     return 0
 
 
