@@ -16,6 +16,7 @@ import pytest
 
 import quadguard  # noqa: F401
 from quadguard import cli
+from quadguard.controllers import CompositeBarrier
 from quadguard.scenario import feasibility
 from quadguard.scenario_file import dump_scenario, load_scenario
 
@@ -45,18 +46,33 @@ def test_example_is_valid_and_feasible(path, capsys):
 
 
 @pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("jax-cache")
+def cli_runs(tmp_path_factory):
+    """``quadguard run --scenario FILE`` once per example (on demand), by file stem."""
+    cache = tmp_path_factory.mktemp("jax-cache")
+    out_root = tmp_path_factory.mktemp("runs")
+    done: dict[str, tuple[int, Path]] = {}
+
+    def run(path: Path) -> tuple[int, Path]:
+        if path.stem not in done:
+            mp = pytest.MonkeyPatch()
+            mp.setenv("QUADGUARD_CACHE_DIR", str(cache))
+            try:
+                out = out_root / path.stem
+                rc = cli.main(
+                    ["run", "--scenario", str(path), "--duration", str(HORIZON), "--out", str(out), "--no-figures"]
+                )
+            finally:
+                mp.undo()
+            done[path.stem] = (rc, out)
+        return done[path.stem]
+
+    return run
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", FILES, ids=[p.stem for p in FILES])
-def test_example_runs(path, tmp_path, cache_dir, monkeypatch, capsys):
-    monkeypatch.setenv("QUADGUARD_CACHE_DIR", str(cache_dir))
-    out = tmp_path / path.stem
-    rc = cli.main(
-        ["run", "--scenario", str(path), "--duration", str(HORIZON), "--out", str(out), "--no-figures"]
-    )
+def test_example_runs(path, cli_runs, capsys):
+    rc, out = cli_runs(path)
     capsys.readouterr()
     summary = json.loads((out / "summary.json").read_text())
     assert rc == 0, summary["message"]
@@ -68,3 +84,21 @@ def test_example_runs(path, tmp_path, cache_dir, monkeypatch, capsys):
     traj = np.genfromtxt(out / "trajectory.csv", delimiter=",", names=True)
     assert traj.shape[0] == int(round(HORIZON / 0.01)) + 1
     assert all(np.all(np.isfinite(traj[name])) for name in traj.dtype.names)
+
+
+@pytest.mark.slow
+def test_paper_file_run_equals_builtin_run(cli_runs, capsys):
+    """The closed loop from examples/paper.toml is the built-in paper run (to the
+    10 significant digits of trajectory.csv) over the test horizon."""
+    from quadguard import io, scenarios
+    from quadguard.simulate import simulate
+
+    rc, out = cli_runs(EXAMPLES / "paper.toml")
+    capsys.readouterr()
+    assert rc == 0
+    from_file = np.genfromtxt(out / "trajectory.csv", delimiter=",", names=True)
+    builtin = simulate(scenarios.paper(duration=HORIZON), CompositeBarrier())
+    names, rows = io.trajectory_table(builtin)
+    assert list(from_file.dtype.names) == names
+    for k, name in enumerate(names):
+        np.testing.assert_allclose(from_file[name], rows[:, k], rtol=1e-9, atol=1e-9, err_msg=name)
