@@ -96,12 +96,14 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "quadguard.cli", *args]
 
 
-def bench_compile(tmp: Path, env: dict) -> dict:
+def bench_compile(tmp: Path, env: dict, duration: float, tag: str = "") -> dict:
     """Cold and warm `quadguard run` of the paper scenario in fresh processes."""
     res = {}
     for kind in ("cold", "warm"):
-        out = tmp / f"run-{kind}"
-        child = run_child(cli("run", "--scenario", "paper", "--out", str(out), "--no-figures"), env)
+        out = tmp / f"run-{kind}{tag}"
+        child = run_child(
+            cli("run", "--scenario", "paper", "--duration", str(duration), "--out", str(out), "--no-figures"), env
+        )
         if child["rc"] != 0:
             raise SystemExit(f"quadguard run ({kind}) failed:\n{child['tail']}")
         summ = json.loads((out / "summary.json").read_text())
@@ -116,17 +118,16 @@ def bench_compile(tmp: Path, env: dict) -> dict:
     return res
 
 
-def bench_profile(repeats: int = 3) -> dict:
+def bench_profile(duration: float, repeats: int = 3) -> dict:
     """In-process: compile split, repeated paper runs, the cost of one RHS evaluation."""
     import equinox as eqx
     import jax
-    import jax.numpy as jnp
 
     from quadguard import scenarios
     from quadguard.controllers import CompositeBarrier
     from quadguard.simulate import closed_loop_vector_field, initial_state, solve
 
-    sc, ctrl = scenarios.paper(), CompositeBarrier()
+    sc, ctrl = scenarios.paper(duration=duration), CompositeBarrier()
     fn = eqx.filter_jit(solve)
     t0 = time.perf_counter()
     lowered = fn.lower(sc, ctrl)
@@ -146,11 +147,13 @@ def bench_profile(repeats: int = 3) -> dict:
 
     @eqx.filter_jit
     def many(y):
-        def body(k, acc):
-            dy = closed_loop_vector_field(k * 1e-4, y, (sc, ctrl))
-            return acc + dy.plant.p[0]
+        # an explicit-Euler chain: each evaluation depends on the previous one, so XLA
+        # can neither hoist nor skip any of them
+        def body(k, y):
+            dy = closed_loop_vector_field(k * 1e-5, y, (sc, ctrl))
+            return jax.tree_util.tree_map(lambda a, b: a + 1e-5 * b, y, dy)
 
-        return jax.lax.fori_loop(0, n_eval, body, jnp.zeros(()))
+        return jax.lax.fori_loop(0, n_eval, body, y)
 
     jax.block_until_ready(many(y0))
     t = time.perf_counter()
@@ -215,7 +218,7 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0) -> dict:
     return out
 
 
-def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int = 1000) -> dict:
+def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int) -> dict:
     """The whole `quadguard sweep` command in a fresh process with a cold cache."""
     cache = tmp / "cache-sweep"
     env = {**env, "QUADGUARD_CACHE_DIR": str(cache)}
@@ -239,9 +242,9 @@ def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int = 1000) -> dict
     }
 
 
-def bench_full_horizon(batch: int) -> dict:
+def bench_full_horizon(batch: int, duration: float) -> dict:
     """The batched program over the paper's full 20-s horizon at one small batch."""
-    return bench_sweep(20.0, [batch])[str(batch)]
+    return bench_sweep(duration, [batch])[str(batch)]
 
 
 def main(argv=None) -> int:
@@ -250,7 +253,11 @@ def main(argv=None) -> int:
     parser.add_argument("--sweep-horizon", type=float, default=2.0, help="horizon of the sweep benchmarks, s")
     parser.add_argument("--full-horizon-batch", type=int, default=8, help="batch of the 20-s sweep measurement (0: skip)")
     parser.add_argument("--batches", default="1,64,1024")
+    parser.add_argument("--smoke", action="store_true", help="tiny settings to check the script itself (numbers meaningless)")
     args = parser.parse_args(argv)
+    duration, n_sweep = 20.0, 1000
+    if args.smoke:
+        duration, n_sweep, args.sweep_horizon, args.batches = 1.0, 20, 0.2, "1,4"
 
     import quadguard  # noqa: F401  (x64)
 
@@ -260,34 +267,43 @@ def main(argv=None) -> int:
         tmp = Path(tmpdir)
         env = {**os.environ, "QUADGUARD_CACHE_DIR": str(tmp / "cache-run"), "MPLBACKEND": "Agg"}
         print("compile (cold, warm) ...", flush=True)
-        comp = bench_compile(tmp, env)
+        comp = bench_compile(tmp, env, duration)
+        # equinox's runtime checks (eqx.error_if, used inside diffrax/optimistix) are host
+        # callbacks by default, and JAX never writes a program with host callbacks to the
+        # persistent cache; EQX_ON_ERROR=nan replaces them by NaN propagation
+        env_nan = {**env, "QUADGUARD_CACHE_DIR": str(tmp / "cache-run-nan"), "EQX_ON_ERROR": "nan"}
+        comp_nan = bench_compile(tmp, env_nan, duration, tag="-nan")
         print("paper run profile ...", flush=True)
-        prof = bench_profile()
+        prof = bench_profile(duration)
         print("sweep throughput ...", flush=True)
         batches = [int(b) for b in args.batches.split(",")]
         sweep = bench_sweep(args.sweep_horizon, batches)
         print("sweep of 1000 runs (CLI) ...", flush=True)
-        s1000 = bench_sweep_cli(tmp, env, args.sweep_horizon)
+        s1000 = bench_sweep_cli(tmp, env, args.sweep_horizon, n_sweep)
         full = None
         if args.full_horizon_batch > 0:
             print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
-            full = bench_full_horizon(args.full_horizon_batch)
+            full = bench_full_horizon(args.full_horizon_batch, duration)
     self_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    duration = 20.0
     result.update(
         {
             "compile_cold_s": comp["cold"]["compile_s"],
             "compile_warm_s": comp["warm"]["compile_s"],
+            "compile_cold_s_EQX_ON_ERROR_nan": comp_nan["cold"]["compile_s"],
+            "compile_warm_s_EQX_ON_ERROR_nan": comp_nan["warm"]["compile_s"],
             "paper_run_wall_s": prof["integration_wall_best_s"],
             "paper_realtime_factor": duration / prof["integration_wall_best_s"],
+            "paper_duration_s": duration,
             "sweep_horizon_s": args.sweep_horizon,
+            "sweep_n": n_sweep,
             "sweep_runs_per_s": {b: v["runs_per_s"] for b, v in sweep.items()},
             "sweep_1000_wall_s": s1000["wall_s"],
             "sweep_1000_peak_rss_mb": s1000["peak_rss_mb"],
             "peak_rss_mb": max(self_rss, child_rss),
             "details": {
                 "compile": comp,
+                "compile_EQX_ON_ERROR_nan": comp_nan,
                 "profile": prof,
                 "sweep": sweep,
                 "sweep_1000": s1000,
@@ -297,6 +313,7 @@ def main(argv=None) -> int:
                     else {
                         "batch": args.full_horizon_batch,
                         **full,
+                        "horizon_s": duration,
                         "implied_1000_run_wall_s_extrapolated": 1000 / full["runs_per_s"],
                     }
                 ),
@@ -310,6 +327,7 @@ def main(argv=None) -> int:
         value = result[key]
         checks[key] = {"value": value, "target": f"{op} {limit}", "met": value <= limit if op == "<=" else value < limit}
     result["targets"] = checks
+    result["smoke"] = bool(args.smoke)
     result["notes"] = [
         "solver settings: the defaults (Tsit5, rtol 1e-7, atol 1e-9); tests/test_accuracy.py checks them "
         "against a 100x tighter run",
@@ -317,7 +335,11 @@ def main(argv=None) -> int:
         "not its 20 s; the full-horizon figure is details.sweep_full_horizon (measured at a small batch; its "
         "1000-run time is an extrapolation, labelled so)",
         "paper_realtime_factor = simulated seconds per wall second of integration (after compilation)",
-        "compile_*_s is the solve compile that `quadguard run` reports (summary.json compile_time_s)",
+        "compile_*_s is the solve compile that `quadguard run` reports (summary.json compile_time_s): "
+        "trace + lower + XLA compile; the persistent cache can only save the XLA part",
+        "compile_warm_s: with the default EQX_ON_ERROR=raise, equinox's runtime checks inside diffrax are "
+        "host callbacks and JAX does not write such programs to the persistent cache, so the warm compile "
+        "is a full compile; *_EQX_ON_ERROR_nan repeat the pair with EQX_ON_ERROR=nan in the environment",
         "peak_rss_mb: the largest resident set of the benchmark process and of each child process",
         "the machine is shared: see machine.load_average_at_start / load_average_at_end",
     ]
@@ -347,6 +369,8 @@ def print_table(r: dict) -> None:
 
     row("compile, cold (s)", "compile_cold_s")
     row("compile, warm cache (s)", "compile_warm_s")
+    t.add_row("compile, cold / warm with EQX_ON_ERROR=nan (s)",
+              f"{r['compile_cold_s_EQX_ON_ERROR_nan']:.3g} / {r['compile_warm_s_EQX_ON_ERROR_nan']:.3g}", "")
     row("paper run wall after compile (s)", "paper_run_wall_s")
     row("paper real-time factor", "paper_realtime_factor")
     for b, v in r["sweep_runs_per_s"].items():
