@@ -239,6 +239,15 @@ def test_report_and_figures(reference):
         r = report["rates"][key]
         assert r["n"] == report["n_feasible"] and 0 <= r["wilson95"][0] <= r["rate"] <= r["wilson95"][1] <= 1
     assert set(report["distributions"]) >= {"min_safety_margin", "final_tracking_error", "effort_u"}
+    # the 20 m/s sideways starts stiffen the loop against the upper performance bound
+    # until the step size collapses: performance violations, attributed at the stop
+    rows = read_runs(out)
+    collapsed = [i for i, st in enumerate(rows["status"]) if st == "step_size_collapsed"]
+    assert collapsed and all(rows["stop_constraint"][i] == "upper" for i in collapsed)
+    assert all(rows["final_upper_margin"][i] < 1e-3 for i in collapsed)
+    assert report["rates"]["performance"]["count"] == len(collapsed) == report["rates"]["not_completed"]["count"]
+    assert report["solver_stop_closest_constraint_counts"] == {"upper": len(collapsed)}
+    assert report["rates"]["safety"]["count"] == 0
     # the attacker's height start sets its distance: it drives the safety margin
     assert report["most_influential_parameter"] == "attacker.p_a0[2]"
     for fig in report["figures"]:

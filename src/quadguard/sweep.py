@@ -207,24 +207,37 @@ def chunk_runs(c: int, chunk_size: int, n: int) -> np.ndarray:
     return np.arange(c * chunk_size, min((c + 1) * chunk_size, n), dtype=np.int64)
 
 
-def _status_columns(metrics: dict[str, np.ndarray], scenario) -> tuple[list[str], list[str | None]]:
-    from quadguard.simulate import classify
+def _status_columns(metrics: dict[str, np.ndarray], scenario) -> dict[str, list]:
+    """Per run: ``status`` (as :func:`quadguard.simulate.classify`, or
+    ``infeasible_start``), ``violated_constraint`` (the event that ended it) and
+    ``stop_constraint``: the violated constraint, or for a run the solver stopped early
+    (step-size collapse, non-finite state, step budget) the constraint with the smallest
+    margin at the stop, as ``quadguard run``'s message names it."""
+    from quadguard.simulate import MARGIN_NAMES, classify
 
-    statuses, constraints = [], []
+    out: dict[str, list] = {"status": [], "violated_constraint": [], "stop_constraint": []}
+    finals = np.stack([metrics[f"final_{k}_margin"] for k in MARGIN_NAMES], axis=1)
     for i in range(metrics["result_code"].shape[0]):
         if not bool(metrics["feasible"][i]):
-            statuses.append("infeasible_start")
-            constraints.append(None)
-            continue
-        raw = types.SimpleNamespace(
-            result=metrics["result_code"][i],
-            t_final=metrics["t_final"][i],
-            event_mask=list(metrics["event_mask"][i]),
-        )
-        status, violation = classify(raw, scenario)
-        statuses.append(status)
-        constraints.append(violation.constraint if violation is not None else None)
-    return statuses, constraints
+            status, violated, stop = "infeasible_start", None, None
+        else:
+            raw = types.SimpleNamespace(
+                result=metrics["result_code"][i],
+                t_final=metrics["t_final"][i],
+                event_mask=list(metrics["event_mask"][i]),
+            )
+            status, violation = classify(raw, scenario)
+            violated = violation.constraint if violation is not None else None
+            if violated in MARGIN_NAMES:
+                stop = violated
+            elif status != "completed" and np.any(np.isfinite(finals[i])):
+                stop = MARGIN_NAMES[int(np.nanargmin(np.where(np.isfinite(finals[i]), finals[i], np.nan)))]
+            else:
+                stop = None
+        out["status"].append(status)
+        out["violated_constraint"].append(violated)
+        out["stop_constraint"].append(stop)
+    return out
 
 
 def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
@@ -252,11 +265,12 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: runs.size], compiled(padded, values))
     wall = time.perf_counter() - t0
-    statuses, constraints = _status_columns(out, prep.scenario)
+    ends = _status_columns(out, prep.scenario)
     cols: dict[str, Any] = {"run": runs}
     cols.update(value_columns(list(prep.specs), [v[: runs.size] for v in values]))
-    cols["status"] = statuses
-    cols["violated_constraint"] = pa.array(constraints, type=pa.string())
+    cols["status"] = ends["status"]
+    cols["violated_constraint"] = pa.array(ends["violated_constraint"], type=pa.string())
+    cols["stop_constraint"] = pa.array(ends["stop_constraint"], type=pa.string())
     cols["feasible"] = out["feasible"]
     for name in METRICS:
         cols[name] = out[name]

@@ -33,6 +33,10 @@ METRICS = {
     "min_upper_margin": "min of Omega_H(s, d_a) - d_e, m (eq 10)",
     "min_lower_margin": "min of d_e - eps, m (eq 11)",
     "min_bound_margin": "min of Omega_H - 2 eps, m (barrier domain)",
+    "final_safety_margin": "d_a - Omega_a at the end of the run, m",
+    "final_upper_margin": "Omega_H - d_e at the end of the run, m",
+    "final_lower_margin": "d_e - eps at the end of the run, m",
+    "final_bound_margin": "Omega_H - 2 eps at the end of the run, m",
     "min_d_a": "min distance to the attacker, m",
     "t_min_d_a": "time of min d_a, s",
     "final_tracking_error": "d_e at the end of the run, m",
@@ -141,6 +145,7 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
     out = {
         "duration_s": jnp.where(count > 0, t_end, nan),
         **{f"min_{k}_margin": lowest(S[f"margin_{k}"]) for k in MARGIN_NAMES},
+        **{f"final_{k}_margin": at_end(S[f"margin_{k}"]) for k in MARGIN_NAMES},
         "min_d_a": lowest(S["d_a"]),
         "t_min_d_a": ts_k[jnp.argmin(S["d_a"])],
         "final_tracking_error": at_end(S["d_e"]),

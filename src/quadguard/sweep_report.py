@@ -5,8 +5,11 @@ Classification of a run (one row of ``runs.parquet``):
 * **infeasible start** - the drawn parameters violate a constraint at t = 0
   (``status == "infeasible_start"``). The controller never had a chance; these runs
   are counted and listed but left out of every rate's denominator.
-* **safety violation** - the run ended on the safety constraint (eq 8), or its
-  minimum safety margin ``d_a - Omega_a`` over the run is negative (possible for a
+* **safety violation** - the run ended on the safety constraint (eq 8); or the
+  solver stopped it early (step-size collapse, non-finite state, step budget) with
+  the safety margin the smallest at the stop (``stop_constraint``: the barrier
+  controller typically stiffens until the step size collapses as a barrier blows
+  up); or its minimum safety margin ``d_a - Omega_a`` is negative (possible for a
   controller that does not stop at violations).
 * **performance violation** - the same for the performance constraints (eqs 10-11)
   and the barrier domain ``Omega_H > 2 eps``.
@@ -51,7 +54,7 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
 def classify_rows(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Boolean masks ``feasible``, ``safety``, ``performance``, ``not_completed``."""
     status = np.asarray(rows["status"], dtype=object)
-    constraint = np.asarray(rows["violated_constraint"], dtype=object)
+    constraint = np.asarray(rows["stop_constraint"], dtype=object)
     feasible = status != "infeasible_start"
 
     def neg(col):
@@ -122,6 +125,8 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
         }
     status, counts = np.unique(np.asarray(rows["status"], dtype=object).astype(str), return_counts=True)
     constraint = np.asarray(rows["violated_constraint"], dtype=object)
+    stop = np.asarray(rows["stop_constraint"], dtype=object)
+    solver_stop = (np.asarray(rows["status"], dtype=object) != "completed") & masks["feasible"] & (constraint == None)  # noqa: E711
     margin = np.asarray(rows["min_safety_margin"], dtype=float)
     influence = {}
     for col in parameter_columns:
@@ -139,6 +144,9 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
         "status_counts": {str(s): int(c) for s, c in zip(status, counts)},
         "violated_constraint_counts": {
             k: int(np.sum(constraint == k)) for k in list(MARGIN_NAMES) + ["non_finite"] if np.any(constraint == k)
+        },
+        "solver_stop_closest_constraint_counts": {
+            k: int(np.sum(solver_stop & (stop == k))) for k in MARGIN_NAMES if np.any(solver_stop & (stop == k))
         },
         "distributions": {
             **{c: _stats(np.asarray(rows[c])[masks["feasible"]]) for c in MARGIN_COLUMNS},
@@ -188,6 +196,17 @@ def markdown(report: dict[str, Any], figures: list[str]) -> str:
         f"| did not complete | {_pct(report['rates']['not_completed'])} |",
         "",
         "Endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["status_counts"].items())) + ".",
+        "",
+        "A run counts as a violation of a constraint when it ended on it (an event), when its min margin "
+        "is negative, or when the solver stopped it early (step-size collapse, non-finite state, step "
+        "budget) with that constraint's margin the smallest at the stop"
+        + (
+            " (solver stops by closest constraint: "
+            + ", ".join(f"{k} {v}" for k, v in report["solver_stop_closest_constraint_counts"].items())
+            + ")."
+            if report["solver_stop_closest_constraint_counts"]
+            else "."
+        ),
         "",
         "## Distributions",
         "",
