@@ -4,10 +4,22 @@ Implements Jin & Hu, "Attacker-Resilient Adaptive Path Following of a Quadrotor
 with Environment-Aware Dynamic Constraints": the plant, the composite-barrier
 controller (as printed and in a working variant), baselines, simulation, metrics
 and figures. Importing quadguard turns on JAX float64 (``jax_enable_x64``): every
-computation here is double precision.
+computation here is double precision. It also defaults ``EQX_ON_ERROR`` to ``nan``
+(see below) so that the compiled closed loop can be served from JAX's persistent
+compilation cache.
 """
 
-import jax
+import os
+
+# equinox's runtime checks (used inside diffrax and optimistix) are host callbacks by
+# default, and JAX never writes a program with host callbacks to its persistent
+# compilation cache, so every process would recompile the closed loop from scratch.
+# With EQX_ON_ERROR=nan a failed check yields NaN instead of raising; quadguard already
+# treats a non-finite state as an ending of its own ("non_finite") and integrates with
+# throw=False. A value set by the user wins.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
