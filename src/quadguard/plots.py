@@ -280,7 +280,7 @@ def _apply_view(ax: Axes, series: Sequence[tuple[np.ndarray, np.ndarray, str, st
         ax.set_ylim(lo - pad, hi + pad)
     y0, y1 = ax.get_ylim()
     trans = blended_transform_factory(ax.transData, ax.transAxes)
-    for t, x, colour, symbol, unit, clip in clipped:
+    for t, x, colour, symbol, unit, _clip in clipped:
         t = np.asarray(t, dtype=float)
         hi_mask = np.isfinite(x) & (x > y1)
         lo_mask = np.isfinite(x) & (x < y0)
@@ -596,7 +596,7 @@ def _style_legend_handles(single: bool, rows, any_obstacle: bool, stopped: bool)
 
 
 def _draw_paths(ax, rows, single: bool, three_d: bool) -> None:
-    for name, colour, p, p_d, p_a, res in rows:
+    for _name, colour, p, p_d, p_a, res in rows:
         att_colour = COLOURS["attacker"] if single else colour
         att_ls = "-" if single else ":"
         des_colour = COLOURS["desired"] if single else colour

@@ -21,7 +21,6 @@ The Python entry point is :func:`run_sweep` (and :func:`rerun` for ``--rerun I``
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import hashlib
