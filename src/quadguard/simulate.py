@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
-
 import diffrax
 import equinox as eqx
 import jax
@@ -316,7 +314,10 @@ def to_result(
             lambda a, b: np.concatenate([a, np.asarray(b)[None]], axis=0), ys, raw.y_final
         )
         ts = np.append(ts, t_final)
-    finite = np.all(np.stack([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))) for x in jax.tree_util.tree_leaves(ys)]), axis=0)
+    finite_per_leaf = [
+        np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))) for x in jax.tree_util.tree_leaves(ys)
+    ]
+    finite = np.all(np.stack(finite_per_leaf), axis=0)
     if not finite.all():  # keep what was computed before the first non-finite state
         first_bad = int(np.argmin(finite))
         ts = ts[:first_bad]
@@ -366,7 +367,3 @@ def simulate(
     jax.block_until_ready(raw)
     wall = time.perf_counter() - t0
     return to_result(raw, scenario, controller, wall_time_s=wall, compile_time_s=compile_time)
-
-
-def raw_to_numpy(raw: RawSolution) -> Any:
-    return jax.tree_util.tree_map(np.asarray, raw)
