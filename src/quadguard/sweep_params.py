@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadguard.errors import QuadguardError
+from quadguard.expr import expression_params, with_params
 
 #: distribution name -> number of arguments (None: one or more)
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "choice": None, "grid": 3}
@@ -171,6 +172,8 @@ class VarySpec:
         shape: shape of one draw (the selection's shape; ``()`` when scaling).
         nominal: the scenario's value of the selection (numpy).
         leaf_shape: shape of the whole array leaf.
+        param: for ``params.NAME``, the name of a scenario-file parameter: every
+            expression that uses it takes the drawn value (``quadguard.expr.with_params``).
     """
 
     path: str
@@ -181,6 +184,7 @@ class VarySpec:
     shape: tuple[int, ...]
     nominal: np.ndarray
     leaf_shape: tuple[int, ...]
+    param: str | None = None
 
     @property
     def text(self) -> str:
@@ -196,6 +200,8 @@ class VarySpec:
         return [f"{self.path}[{','.join(map(str, ix))}]" for ix in np.ndindex(*self.shape)]
 
     def get_leaf(self, scenario) -> Any:
+        if self.param is not None:
+            return expression_params(scenario)[self.param]
         obj = scenario
         for step in self.steps:
             obj = getattr(obj, step.attr) if step.attr is not None else obj[step.item]
@@ -207,6 +213,8 @@ class VarySpec:
         sel = leaf if self.index is None else leaf[self.index]
         new_sel = sel * value if self.scale else jnp.broadcast_to(value, sel.shape).astype(leaf.dtype)
         new = new_sel if self.index is None else leaf.at[self.index].set(new_sel)
+        if self.param is not None:
+            return with_params(scenario, {self.param: new})
         return eqx.tree_at(self.get_leaf, scenario, new)
 
 
@@ -247,6 +255,8 @@ def resolve(scenario, path: str, dist: Distribution, scale: bool = False) -> Var
     path = path.replace(" ", "")
     if not path:
         raise SweepSpecError("empty parameter path; write e.g. attacker.p_a0[0]=uniform(0, 2)")
+    if path == "params" or path.startswith("params."):
+        return _resolve_param(scenario, path, dist, scale)
     segments = path.split(".")
     obj, steps, done = scenario, [], ""
     index: tuple[int, ...] | None = None
@@ -320,6 +330,35 @@ def resolve(scenario, path: str, dist: Distribution, scale: bool = False) -> Var
         shape=shape,
         nominal=np.array(nominal),
         leaf_shape=tuple(leaf.shape),
+    )
+
+
+def _resolve_param(scenario, path: str, dist: Distribution, scale: bool) -> VarySpec:
+    """``params.NAME``: a named constant of a scenario file's ``[params]`` table."""
+    known = expression_params(scenario)
+    name = path[len("params.") :]
+    if not known:
+        raise SweepSpecError(
+            f"'{path}': scenario '{scenario.name}' has no named parameters (only scenario files "
+            "with a [params] table do); vary a scenario field instead"
+        )
+    if name not in known:
+        near = difflib.get_close_matches(name, list(known), n=1)
+        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        raise SweepSpecError(
+            f"unknown parameter '{name}' in 'params'{hint}; valid names there: {', '.join(sorted(known))}"
+        )
+    nominal = np.asarray(known[name])
+    return VarySpec(
+        path=path,
+        steps=(Step(attr="params"), Step(attr=name)),
+        index=None,
+        scale=scale,
+        dist=dist,
+        shape=() if scale else tuple(nominal.shape),
+        nominal=np.array(nominal),
+        leaf_shape=tuple(nominal.shape),
+        param=name,
     )
 
 
