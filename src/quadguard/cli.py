@@ -120,6 +120,23 @@ def _cmd_run(args) -> int:
     return 0 if summ["status"] == "completed" else 1
 
 
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """``--scenario`` and ``--duration``, shared by every command that simulates."""
+    p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
+    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
+
+
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """``--controller`` and ``--variant`` (see :func:`make_controller`)."""
+    p.add_argument("--controller", default="composite_barrier", help="controller name")
+    p.add_argument(
+        "--variant",
+        default="default",
+        choices=VARIANTS,
+        help="composite-barrier variant: 'default' (working, docs/deviations.md) or 'printed'",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="quadguard",
@@ -128,16 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="simulate one scenario with one controller")
-    run.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
+    add_scenario_options(run)
+    add_controller_options(run)
     run.add_argument("--out", default="results/paper", help="output folder")
-    run.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
-    run.add_argument("--controller", default="composite_barrier", help="controller name")
-    run.add_argument(
-        "--variant",
-        default="default",
-        choices=VARIANTS,
-        help="composite-barrier variant: 'default' (working, docs/deviations.md) or 'printed'",
-    )
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.set_defaults(func=_cmd_run)
 

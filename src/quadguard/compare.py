@@ -464,6 +464,8 @@ def _cmd_compare(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register ``quadguard compare``."""
+    from quadguard.cli import add_scenario_options
+
     p = subparsers.add_parser(
         "compare",
         help="run several controllers on one scenario and compare them",
@@ -473,7 +475,7 @@ def add_parser(subparsers) -> None:
             "Exit code 1 when a run ended early."
         ),
     )
-    p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
+    add_scenario_options(p)
     p.add_argument(
         "--controllers",
         nargs="+",
@@ -482,7 +484,6 @@ def add_parser(subparsers) -> None:
         help="controllers to compare (default: %(default)s); e.g. composite_barrier:printed",
     )
     p.add_argument("--out", default="results/compare", help="output folder")
-    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=_cmd_compare)
 

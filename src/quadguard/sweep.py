@@ -752,6 +752,8 @@ def _cmd_sweep(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register ``quadguard sweep``."""
+    from quadguard.cli import add_controller_options, add_scenario_options
+
     p = subparsers.add_parser(
         "sweep",
         help="Monte Carlo sweep: many runs with drawn parameters, rates with confidence intervals",
@@ -764,14 +766,12 @@ def add_parser(subparsers) -> None:
             "grid(a, b, n). A scenario file's [sweep] table (PATH = \"DIST\") adds specs. See docs/sweeps.md."
         ),
     )
-    p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
-    p.add_argument("--controller", default="composite_barrier", help="controller name")
-    p.add_argument("--variant", default="default", choices=("default", "printed"), help="composite-barrier variant")
+    add_scenario_options(p)
+    add_controller_options(p)
     p.add_argument("--n", type=int, default=100, help="number of runs (default 100)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws (default 0)")
     p.add_argument("--out", required=True, help="output folder (the durable store)")
     p.add_argument("--vary", action="append", metavar="PATH=DIST", help="a parameter and its distribution (repeatable)")
-    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
     p.add_argument("--memory", default=DEFAULT_MEMORY, help=f"memory budget of one chunk, e.g. 4GB (default {DEFAULT_MEMORY})")
     p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None, help="runs per chunk (overrides --memory)")
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
