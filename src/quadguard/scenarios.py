@@ -114,8 +114,9 @@ def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scena
     p(0) = 0, p_a(0) = (1, -1, 10), Theta(0) = (0, 0, 0.5), zero velocities.
 
     Not printed, chosen here: s(0) = 0, sdot(0) = v_d(0, d_a(0)), What(0) = 0,
-    deltahat(0) = muhat_m(0) = muhat_J(0) = 0, rhohat_J(0) = 1 (rhohat_J(0) = 0 makes
-    the torque law (40) identically zero for all time), horizon 20 s.
+    deltahat(0) = muhat_m(0) = muhat_J(0) = 0, rhohat_J(0) = 1 (a unit guess of
+    1/J_lower; with 0 the torque law (40) gives tau = 0 at t = 0 only, as (42) then
+    raises the estimate), horizon 20 s.
 
     The paper's Fig. 5 shows "two obstacles represented by cylinders" that it never
     defines; the two drawn here sit inside the bends of the N-shaped path, as
