@@ -85,6 +85,7 @@ class AttitudeState(eqx.Module):
     mu_J_hat: Scalar  # estimate of mu_J of (63)                    (43)
     Theta_c: Vec3  # filtered attitude command
     Theta_c_dot: Vec3  # its derivative
+    xi: Vec3  # integral of z_Theta (deviation D5; frozen at 0 without integral action)
 
 
 class AttitudeSignals(NamedTuple):
@@ -110,12 +111,31 @@ class AttitudeLoop(eqx.Module):
             the design's ``eps_r`` as printed (a study knob, see docs/deviations.md).
         rho_min: projection floor for ``rhohat_J`` (D3 uses 0; a positive floor is a
             study knob, see docs/deviations.md).
+        integral_damping: integral action on ``z_Theta`` (deviation D5), given as the
+            damping ratio ``zeta_I`` of the z_Theta subsystem ``z'' + k z' + k_I z = 0``,
+            ``k = K_Theta + nu/2``, so ``k_I = (k / (2 zeta_I))^2``; ``None`` turns it
+            off (as printed). Needs the command filter.
     """
 
     command_filter: float | None = eqx.field(static=True, default=20.0)
     rho_projection: bool = eqx.field(static=True, default=True)
     eps_tau: float | None = eqx.field(static=True, default=None)
     rho_min: float = eqx.field(static=True, default=0.0)
+    integral_damping: float | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.integral_damping is not None:
+            if self.command_filter is None:
+                raise ValueError("AttitudeLoop: integral action (D5) needs the command filter (D2)")
+            if not self.integral_damping > 0:
+                raise ValueError(f"AttitudeLoop.integral_damping must be positive; got {self.integral_damping!r}")
+
+    def k_I(self, gains: AttitudeGains) -> Scalar:
+        """Integral gain of D5, ``k_I = (k / (2 zeta_I))^2`` with ``k = K_Theta + nu/2``
+        (0 without integral action)."""
+        if self.integral_damping is None:
+            return jnp.asarray(0.0)
+        return (0.5 * (gains.K_Theta + 0.5 * gains.nu) / self.integral_damping) ** 2
 
     def init(self, Theta_d0: Vec3, rho_J_hat0: Scalar, mu_J_hat0: Scalar) -> AttitudeState:
         return AttitudeState(
@@ -123,6 +143,7 @@ class AttitudeLoop(eqx.Module):
             mu_J_hat=jnp.asarray(mu_J_hat0, dtype=jnp.float64),
             Theta_c=jnp.asarray(Theta_d0, dtype=jnp.float64),
             Theta_c_dot=jnp.zeros(3),
+            xi=jnp.zeros(3),
         )
 
     def __call__(
@@ -162,8 +183,9 @@ class AttitudeLoop(eqx.Module):
             Theta_c_dot = state.Theta_c_dot
             Theta_c_ddot = w**2 * (Theta_d - state.Theta_c) - 2.0 * w * Theta_c_dot
             z_Theta = Theta - state.Theta_c
-            alpha = Theta_c_dot - k * z_Theta
-            alpha_dot = Theta_c_ddot - k * (Thetadot - Theta_c_dot)
+            k_I = self.k_I(gains)
+            alpha = Theta_c_dot - k * z_Theta - k_I * state.xi
+            alpha_dot = Theta_c_ddot - k * (Thetadot - Theta_c_dot) - k_I * z_Theta
             # Xi with the now-known alpha_Theta' in place of the Thetadot_d bound.
             Xi = _spectral_norm(Psi) * (
                 jnp.linalg.norm(Psidot @ alpha)
@@ -198,6 +220,7 @@ class AttitudeLoop(eqx.Module):
             mu_J_hat=mu_dot,
             Theta_c=Theta_c_dot,
             Theta_c_dot=Theta_c_ddot,
+            xi=z_Theta if self.integral_damping is not None else jnp.zeros(3),
         )
         signals = AttitudeSignals(tau=tau, z_Theta=z_Theta, z_omega=z_omega, Xi=Xi, Theta_ref=Theta_ref)
         return signals, state_dot

@@ -17,7 +17,7 @@ from pathlib import Path
 #: modules that register further subcommands
 SUBCOMMAND_MODULES = ("quadguard.compare", "quadguard.scenario_file", "quadguard.sweep")
 
-VARIANTS = ("default", "printed")
+VARIANTS = ("default", "regularised", "printed")
 
 
 def enable_compilation_cache() -> None:
@@ -45,7 +45,7 @@ def make_controller(name: str, variant: str = "default"):
 
         if variant not in VARIANTS:
             raise QuadguardError(f"unknown variant '{variant}'; choose one of: {', '.join(VARIANTS)}")
-        return CompositeBarrier() if variant == "default" else CompositeBarrier.printed()
+        return CompositeBarrier.variants()[variant]
     return CONTROLLERS[name]()
 
 
@@ -133,7 +133,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         "--variant",
         default="default",
         choices=VARIANTS,
-        help="composite-barrier variant: 'default' (working, docs/deviations.md) or 'printed'",
+        help="composite-barrier variant: 'default' (D1-D5, docs/deviations.md), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
     )
 
 

@@ -33,6 +33,38 @@ def violation_intervals(t: np.ndarray, margin: np.ndarray) -> list[dict[str, flo
     return out
 
 
+def saturation(result: SimulationResult) -> dict[str, Any]:
+    """Actuator saturation over the saved grid: for the thrust and for each torque axis,
+    the limit, the time the command lay outside it (saved samples times their
+    spacing), the peak demanded and the peak delivered."""
+    S, t = result.signals, result.t
+    plant = result.scenario.plant
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    F, F_del = S["F"], S["F_delivered"]
+    F_max = float(plant.F_max)
+    out: dict[str, Any] = {
+        "thrust": {
+            "limit": _f(F_max),
+            "time_saturated_s": float(np.count_nonzero(F != F_del) * dt),
+            "peak_demanded": _f(F.max()),
+            "peak_delivered": _f(F_del.max()),
+            "min_demanded": _f(F.min()),
+        }
+    }
+    tau, tau_del = np.abs(S["tau"]), np.abs(S["tau_delivered"])
+    limits = np.broadcast_to(np.asarray(plant.tau_max, dtype=float), (3,))
+    out["torque"] = {
+        axis: {
+            "limit": _f(limits[i]),
+            "time_saturated_s": float(np.count_nonzero(tau[:, i] != tau_del[:, i]) * dt),
+            "peak_demanded": _f(tau[:, i].max()),
+            "peak_delivered": _f(tau_del[:, i].max()),
+        }
+        for i, axis in enumerate(("roll", "pitch", "yaw"))
+    }
+    return out
+
+
 def _finite_all(signals: dict[str, np.ndarray]) -> bool:
     return all(np.all(np.isfinite(v)) for v in signals.values())
 
@@ -68,7 +100,9 @@ def summary(result: SimulationResult) -> dict[str, Any]:
         "final_thrust": _f(S["F"][-1]),
         "hover_thrust": float(sc.plant.m * sc.plant.g),
         "peak_thrust": _f(S["F"].max()),
+        "peak_thrust_delivered": _f(S["F_delivered"].max()),
         "peak_torque": _f(np.abs(S["tau"]).max()),
+        "saturation": saturation(result),
         "max_attitude_error_last_half": _f(att_err[half].max()),
         "max_attitude_error_last_half_per_axis": [_f(x) for x in att_err[half].max(axis=0)],
         "path_progress": _f(S["s"][-1]),
@@ -111,4 +145,4 @@ def control_effort(result: SimulationResult) -> dict[str, float]:
     }
 
 
-__all__ = ["MARGIN_TEXT", "control_effort", "summary", "violation_intervals"]
+__all__ = ["MARGIN_TEXT", "control_effort", "saturation", "summary", "violation_intervals"]

@@ -62,14 +62,29 @@ class Mission(eqx.Module):
     eps: Scalar = eqx.field(converter=_f64)
 
 
+def _vec3(x):
+    return jnp.broadcast_to(_f64(x), (3,))
+
+
 class Plant(eqx.Module):
-    """The true quadrotor (eqs 1-3)."""
+    """The true quadrotor (eqs 1-3) and its actuator limits.
+
+    The limits act in the plant only: the thrust delivered is ``clip(F, 0, F_max)`` and
+    each torque ``clip(tau_i, -tau_max_i, tau_max_i)``; the controllers do not know them.
+    ``inf`` (the default) is no limit.
+    """
 
     m: Scalar = eqx.field(converter=_f64)  # mass, kg (measured)
     J: Float[Array, "3 3"] = eqx.field(converter=_f64)  # inertia, kg m^2 (unknown)
     g: Scalar = eqx.field(converter=_f64)  # gravity, m/s^2
     N1: Callable[[Scalar], Vec3]  # force disturbance N_1(t), N (unknown)
     N2: Callable[[Scalar], Vec3]  # torque disturbance N_2(t), N m (unknown)
+    F_max: Scalar = eqx.field(converter=_f64, default=float("inf"))  # thrust limit, N
+    tau_max: Vec3 = eqx.field(converter=_vec3, default=float("inf"))  # torque limits, N m
+
+    def actuate(self, F: Scalar, tau: Vec3) -> tuple[Scalar, Vec3]:
+        """What the actuators deliver for the commanded thrust and torques."""
+        return jnp.clip(F, 0.0, self.F_max), jnp.clip(tau, -self.tau_max, self.tau_max)
 
 
 class Attacker(eqx.Module):

@@ -178,6 +178,22 @@ class PlantTable(_Table):
     g: Positive = 9.81
     N1: _expr3(("t",)) = ["0", "0", "0"]
     N2: _expr3(("t",)) = ["0", "0", "0"]
+    F_max: Annotated[
+        float | None, Field(gt=0, allow_inf_nan=False, description="the thrust limit, a finite number of N > 0")
+    ] = None
+    tau_max: Annotated[
+        float | list[Annotated[float, Field(gt=0, allow_inf_nan=False)]] | None,
+        Field(description="the torque limit, N m: a finite number > 0, or a list of 3 (roll, pitch, yaw)"),
+    ] = None
+
+    @field_validator("tau_max")
+    @classmethod
+    def _tau_max(cls, tau_max):
+        if isinstance(tau_max, list) and len(tau_max) != 3:
+            _fail(f"tau_max has {len(tau_max)} entries", "a number > 0 or a list of 3 numbers > 0, N m")
+        if isinstance(tau_max, float) and not (math.isfinite(tau_max) and tau_max > 0):
+            _fail(f"tau_max = {tau_max}", "a number > 0 or a list of 3 numbers > 0, N m")
+        return tau_max
 
     @field_validator("J")
     @classmethod
@@ -576,7 +592,15 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
         mission=Mission(
             p_d=fns["p_d"], v_d=fns["v_d"], Omega_a=fns["Omega_a"], Omega_H=fns["Omega_H"], psi_d=fns["psi_d"], eps=mi.eps
         ),
-        plant=Plant(m=pl.m, J=arr(pl.J), g=pl.g, N1=fns["N1"], N2=fns["N2"]),
+        plant=Plant(
+            m=pl.m,
+            J=arr(pl.J),
+            g=pl.g,
+            N1=fns["N1"],
+            N2=fns["N2"],
+            F_max=float("inf") if pl.F_max is None else pl.F_max,
+            tau_max=float("inf") if pl.tau_max is None else arr(pl.tau_max),
+        ),
         attacker=Attacker(law=fns["v_a"], p_a0=arr(at.p_a0)),
         design=Design(
             position=PositionGains(**de.position.model_dump()),
@@ -782,6 +806,17 @@ def _toml_vec(x, what: str, shape: tuple[int, ...]) -> str:
     return "[" + ", ".join(_toml_vec(row, what, row.shape) for row in arr) + "]"
 
 
+def _limit_lines(pl) -> list[str]:
+    """``F_max`` / ``tau_max`` lines of ``[plant]`` (none for an unlimited actuator)."""
+    out = []
+    if math.isfinite(float(np.asarray(pl.F_max))):
+        out.append(f"F_max = {_toml_float(pl.F_max, 'plant.F_max')}  # thrust limit, N (unknown to the controller)")
+    tau = np.asarray(pl.tau_max, dtype=np.float64)
+    if np.all(np.isfinite(tau)):
+        out.append(f"tau_max = {_toml_vec(tau, 'plant.tau_max', (3,))}  # torque limits, N m (unknown to the controller)")
+    return out
+
+
 def _toml_strs(texts) -> str:
     return "[" + ", ".join(_toml_str(t) for t in texts) + "]"
 
@@ -904,6 +939,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         f"g = {f(pl.g, 'plant.g')}  # m/s^2",
         f"N1 = {_toml_strs(_sources(pl.N1, 'plant.N1', 3))}  # force disturbance N_1(t), N",
         f"N2 = {_toml_strs(_sources(pl.N2, 'plant.N2', 3))}  # torque disturbance N_2(t), N m",
+        *_limit_lines(pl),
         "",
         "[attacker]  # p_a' = v_a(Z_a), Z_a = p - p_a = (Z_x, Z_y, Z_z), d_a = |Z_a|; unknown to the controller",
         f"v_a = {_toml_strs(_sources(at.law, 'attacker.v_a', 3))}",

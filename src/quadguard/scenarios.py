@@ -106,6 +106,21 @@ def paper_design() -> Design:
     )
 
 
+#: the paper vehicle's actuator limits (not printed; chosen here, docs/deviations.md):
+#: F_max = 2 m g, and the torques that four rotors of F_max / 4 each give from hover on
+#: an arm of l = 0.25 m with a drag-to-thrust ratio kappa = 0.016 m: l m g / 2 in roll
+#: and pitch (one opposing pair from 0 to F_max / 4), kappa m g in yaw.
+PAPER_ARM_M = 0.25
+PAPER_DRAG_RATIO_M = 0.016
+
+
+def paper_actuator_limits(m: float = 4.0, g: float = 9.81) -> tuple[float, tuple[float, float, float]]:
+    """``(F_max, tau_max)`` of the paper's vehicle: ``2 m g`` and
+    ``(l m g / 2, l m g / 2, kappa m g)``."""
+    rp = PAPER_ARM_M * m * g / 2.0
+    return 2.0 * m * g, (rp, rp, PAPER_DRAG_RATIO_M * m * g)
+
+
 def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scenario:
     """Section VI of the paper.
 
@@ -116,7 +131,8 @@ def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scena
     Not printed, chosen here: s(0) = 0, sdot(0) = v_d(0, d_a(0)), What(0) = 0,
     deltahat(0) = muhat_m(0) = muhat_J(0) = 0, rhohat_J(0) = 1 (a unit guess of
     1/J_lower; with 0 the torque law (40) gives tau = 0 at t = 0 only, as (42) then
-    raises the estimate), horizon 20 s.
+    raises the estimate), horizon 20 s; actuator limits :func:`paper_actuator_limits`
+    (F_max = 78.48 N, tau_max = (4.905, 4.905, 0.628) N m).
 
     The paper's Fig. 5 shows "two obstacles represented by cylinders" that it never
     defines; the two drawn here sit inside the bends of the N-shaped path, as
@@ -132,6 +148,8 @@ def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scena
             g=9.81,
             N1=CosineDisturbance(amplitude=[0.05, 0.05, 0.15], frequency=[0.1, 0.2, 0.2]),
             N2=CosineDisturbance(amplitude=[0.02, 0.02, 0.15], frequency=[0.1, 0.2, 0.2]),
+            F_max=paper_actuator_limits()[0],
+            tau_max=paper_actuator_limits()[1],
         ),
         attacker=Attacker(law=PaperAttackerLaw(), p_a0=[1.0, -1.0, 10.0]),
         design=paper_design(),

@@ -62,9 +62,8 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     scenario, controller = args
     out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
     plant = scenario.plant
-    plant_dot = plant_vector_field(
-        y.plant, out.F, out.tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t)
-    )
+    F, tau = plant.actuate(out.F, out.tau)
+    plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
     p_a_dot = scenario.attacker.law(y.plant.p - y.p_a)
     return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot)
 
@@ -178,6 +177,7 @@ def outputs(scenario: Scenario, controller: AbstractController, t: Scalar, y: Cl
     out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
+    F_delivered, tau_delivered = scenario.plant.actuate(out.F, out.tau)
     sig = {
         "p": y.plant.p,
         "v": y.plant.v,
@@ -189,6 +189,8 @@ def outputs(scenario: Scenario, controller: AbstractController, t: Scalar, y: Cl
         "u": out.u,
         "F": out.F,
         "tau": out.tau,
+        "F_delivered": F_delivered,
+        "tau_delivered": tau_delivered,
         "s": out.s,
         "sdot": out.sdot,
         "v_d": out.v_d,

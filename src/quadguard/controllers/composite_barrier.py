@@ -94,7 +94,8 @@ class CompositeBarrier(AbstractController):
 
     regularisation: float = eqx.field(static=True, default=1.0)
     feedforward: bool = eqx.field(static=True, default=True)
-    attitude: AttitudeLoop = AttitudeLoop()
+    barrier_weight: float | None = eqx.field(static=True, default=None)
+    attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     name: ClassVar[str] = "composite_barrier"
     terminates_on_violation: ClassVar[bool] = True
@@ -108,18 +109,31 @@ class CompositeBarrier(AbstractController):
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
+    @classmethod
+    def regularised(cls) -> CompositeBarrier:
+        """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
+        return cls(barrier_weight=1.0, attitude=AttitudeLoop())
+
+    @classmethod
+    def variants(cls) -> dict[str, CompositeBarrier]:
+        """The named variants, by name (``quadguard run --variant NAME``)."""
+        return {"default": cls(), "regularised": cls.regularised(), "printed": cls.printed()}
+
     @property
     def variant(self) -> str:
-        printed = CompositeBarrier.printed()
-        if (self.regularisation, self.feedforward, self.attitude) == (
-            printed.regularisation,
-            printed.feedforward,
-            printed.attitude,
-        ):
-            return "printed"
-        if (self.regularisation, self.feedforward, self.attitude) == (1.0, True, AttitudeLoop()):
-            return "default"
+        for name, ctrl in CompositeBarrier.variants().items():
+            if ctrl == self:
+                return name
         return "custom"
+
+    def k_p(self, knowledge: Knowledge) -> Scalar:
+        """The weight k_p of V_p in V = k_p V_p + V_v + V_s (deviation D4).
+
+        ``barrier_weight=None`` chooses it from the design: ``K_v K_e eps^2``."""
+        if self.barrier_weight is None:
+            gains = knowledge.design.position
+            return gains.K_v * gains.K_e * knowledge.mission.eps**2
+        return jnp.asarray(self.barrier_weight, dtype=jnp.float64)
 
     # --- Step 1 -------------------------------------------------------------------
 
@@ -186,6 +200,7 @@ class CompositeBarrier(AbstractController):
         gains, eps_r, m, g = design.position, design.eps_r, knowledge.m, knowledge.g
         p, v = plant.p, plant.v
         s, sdot, W_hat, delta_hat = state.s, state.sdot, state.W_hat, state.delta_hat
+        k_p = self.k_p(knowledge)
 
         def alpha_fn(s_, p_, pa_, W_, dh_):
             sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_)
@@ -213,13 +228,13 @@ class CompositeBarrier(AbstractController):
         delta_dot = (
             gains.n_delta_a
             * (
-                robust_gain(sf.G_1 @ sf.G_1, eps_r)
+                k_p * robust_gain(sf.G_1 @ sf.G_1, eps_r)
                 + robust_gain(Ha_T_zv @ Ha_T_zv, eps_r)
                 + robust_gain((z_s * dvd_dda) ** 2, eps_r)
             )
             - gains.sigma_delta_a * delta_hat
         )
-        c = sf.G_1 - Ha_T_zv - z_s * dvd_dda * e_a
+        c = k_p * sf.G_1 - Ha_T_zv - z_s * dvd_dda * e_a
         W_dot = -gains.n_wa * jnp.outer(B_a, c) - gains.sigma_wa * W_hat
         mu_m_dot = gains.n_mu_m * robust_gain(z_v @ z_v, eps_r) - gains.sigma_mu_m * state.mu_m_hat
 
@@ -231,7 +246,7 @@ class CompositeBarrier(AbstractController):
         # Control law (24)
         u_bar = (
             gains.K_v * z_v
-            + sf.G_2
+            + k_p * sf.G_2
             + g * E_Z
             - h_s * v_d
             - H_p @ v
@@ -247,7 +262,7 @@ class CompositeBarrier(AbstractController):
             -gains.K_s * z_s
             + dvd_ds * sdot
             + dvd_dda * (e_a @ v)
-            - sf.g_s
+            - k_p * sf.g_s
             + z_v @ h_s
             - dvd_dda * (e_a @ va_hat)
             - delta_hat * z_s * dvd_dda**2 / jnp.sqrt((z_s * dvd_dda) ** 2 + eps_r**2)
