@@ -4,12 +4,13 @@ The decisive check is an exact identity: along the closed loop with a perfect th
 vector (F R e_z = u, so the attitude loop's lag is zero), an arbitrary true attacker
 velocity pdot_a and disturbance N_1, Steps 1-2 and the timing law give
 
-  d/dt (V_p + V_v + V_s) = -K_e eta_e^2 - K_a eta_a^2 - K_v |z_v|^2 - K_s z_s^2
-        - deltahat (r(|G_1|) + r(|H_a^T z_v|) + r(|z_s v_d,da|)) - muhat_m r(|z_v|)
-        + z_v^T N_1 / m - (pdot_a - What^T B_a)^T c          [+ D1 term]
+  d/dt (k_p V_p + V_v + V_s) = -k_p (K_e eta_e^2 + K_a eta_a^2) - K_v |z_v|^2 - K_s z_s^2
+        - deltahat (k_p r(|G_1|) + r(|H_a^T z_v|) + r(|z_s v_d,da|)) - muhat_m r(|z_v|)
+        + z_v^T N_1 / m - (pdot_a - What^T B_a)^T c          [+ k_p D1 term]
 
-with c = G_1 - H_a^T z_v - z_s v_d,da e_a, r(x) = x^2 / sqrt(x^2 + eps_r^2), and for
-the regularised variant D1 the extra lambda^2 (G_2^T a0 - N) / (|G_2|^2 + lambda^2).
+with c = k_p G_1 - H_a^T z_v - z_s v_d,da e_a, r(x) = x^2 / sqrt(x^2 + eps_r^2), k_p = 1
+as printed (deviation D4 weights V_p), and for D1 the extra
+lambda^2 (G_2^T a0 - N) / (|G_2|^2 + lambda^2).
 The left side is computed by one independent forward-mode derivative of the three
 functions along the state's actual velocity, so the identity checks h_s, H_p, H_a,
 (d alpha_v / d What) What', the control law (24) and the timing law (27) at once.
@@ -31,7 +32,7 @@ KN = SC.knowledge
 GAINS = SC.design.position
 EPS_R = SC.design.eps_r
 M_MASS, G = float(SC.plant.m), float(SC.plant.g)
-VARIANTS = {"printed": CompositeBarrier.printed(), "default": CompositeBarrier()}
+VARIANTS = CompositeBarrier.variants()
 _INIT = {}
 
 
@@ -82,7 +83,7 @@ def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh):
     d_a = jnp.linalg.norm(p - p_a)
     z_v = v - sf.alpha_v
     z_s = sdot - KN.mission.v_d(s, d_a)
-    return sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
+    return controller.k_p(KN) * sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
 
 
 @eqx.filter_jit
@@ -103,15 +104,15 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     z_s = st.sdot - v_d
     B_a = SC.design.rbf.basis(E_a)
     Delta = pa_dot - st.W_hat.T @ B_a
-    c = sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
+    k_p = ctrl.k_p(KN)
+    c = k_p * sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
     w = H_a.T @ z_v
     rhs = (
-        -GAINS.K_e * sf.eta_e**2
-        - GAINS.K_a * sf.eta_a**2
+        -k_p * (GAINS.K_e * sf.eta_e**2 + GAINS.K_a * sf.eta_a**2)
         - GAINS.K_v * z_v @ z_v
         - GAINS.K_s * z_s**2
         - st.delta_hat
-        * (robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain((z_s * vd_da) ** 2, EPS_R))
+        * (k_p * robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain((z_s * vd_da) ** 2, EPS_R))
         - st.mu_m_hat * robust_gain(z_v @ z_v, EPS_R)
         + z_v @ N1 / M_MASS
         - Delta @ c
@@ -119,7 +120,7 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     if ctrl.regularisation > 0 or ctrl.feedforward:
         a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d * (1.0 if ctrl.feedforward else 0.0)
         lam2 = ctrl.regularisation**2
-        rhs = rhs + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
+        rhs = rhs + k_p * lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
     return lhs, rhs
 
 
@@ -151,7 +152,7 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
         (v_d, sf.alpha_v, va_hat),
     )
     expected = -GAINS.K_e * sf.eta_e**2 - GAINS.K_a * sf.eta_a**2 - st.delta_hat * robust_gain(sf.G_1 @ sf.G_1, EPS_R)
-    if variant == "default":
+    if ctrl.feedforward:
         a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d
         lam2 = ctrl.regularisation**2
         expected = expected + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
@@ -169,9 +170,11 @@ def test_matrix_form_equals_kronecker_form_of_the_network_term():
     assert not np.isclose(G1 @ W.T @ B, np.kron(G1, B) @ vecWT)
 
 
-def test_adaptive_weight_law_is_eq30_in_matrix_form():
-    """What' = -n_wa B_a c^T - sigma_wa What with c = G_1 - H_a^T z_v - z_s v_d,da e_a."""
-    ctrl = CompositeBarrier()
+@pytest.mark.parametrize("variant", ["default", "regularised"])
+def test_adaptive_weight_law_is_eq30_in_matrix_form(variant):
+    """What' = -n_wa B_a c^T - sigma_wa What with c = k_p G_1 - H_a^T z_v - z_s v_d,da e_a
+    (k_p = 1 as printed; D4 weights the G_1 term)."""
+    ctrl = VARIANTS[variant]
     plant, p_a, st, _, _ = random_state(7, ctrl)
     out = _call(ctrl, plant, p_a, st)
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
@@ -181,7 +184,7 @@ def test_adaptive_weight_law_is_eq30_in_matrix_form():
     H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat).alpha_v)(p_a)
     z_v = plant.v - sf.alpha_v
     z_s = st.sdot - KN.mission.v_d(st.s, d_a)
-    c = sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
+    c = ctrl.k_p(KN) * sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
     B_a = SC.design.rbf.basis(E_a)
     expected = -GAINS.n_wa * jnp.outer(B_a, c) - GAINS.sigma_wa * st.W_hat
     np.testing.assert_allclose(out.state_dot.W_hat, expected, rtol=1e-10, atol=1e-12)
@@ -190,4 +193,31 @@ def test_adaptive_weight_law_is_eq30_in_matrix_form():
 def test_printed_and_default_variants_are_named():
     assert CompositeBarrier.printed().variant == "printed"
     assert CompositeBarrier().variant == "default"
+    assert CompositeBarrier.regularised().variant == "regularised"
     assert CompositeBarrier(regularisation=0.5).variant == "custom"
+
+
+def test_barrier_weight_of_the_default_is_K_v_K_e_eps_squared():
+    """D4: k_p = K_v K_e eps^2, so that the velocity-loop mode near d_e = 2 eps,
+    s^2 + (K_v + K_e) s + K_v K_e + k_p / eps^2, has damping ratio
+    (K_v + K_e) / (2 sqrt(2 K_v K_e)) >= 1/sqrt(2) whatever the gains."""
+    k_p = float(CompositeBarrier().k_p(KN))
+    assert k_p == pytest.approx(float(GAINS.K_v * GAINS.K_e * KN.mission.eps**2), rel=1e-15)
+    assert float(CompositeBarrier.regularised().k_p(KN)) == 1.0
+    K_v, K_e, eps = float(GAINS.K_v), float(GAINS.K_e), float(KN.mission.eps)
+    stiffness = K_v * K_e + k_p / eps**2
+    zeta = (K_v + K_e) / (2.0 * np.sqrt(stiffness))
+    assert zeta >= 1.0 / np.sqrt(2.0)
+    # the linearisation: the barrier's curvature at its minimum d_e = 2 eps is 1/eps^2
+    mission = KN.mission
+    s, p_a = jnp.asarray(3.0), jnp.array([1e4, 1e4, -1e4])  # far: p_d(s, d_a) barely moves with p
+    d_a = jnp.linalg.norm(p_a)
+    direction = jnp.array([0.6, 0.0, 0.8])
+
+    def V_along(x):  # V_p along a ray from p_d, at distance 2 eps + x
+        p = mission.p_d(s, d_a) + (2 * mission.eps + x) * direction
+        geo = barrier.geometry(mission, s, p, p_a)
+        return 0.5 * barrier.eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2
+
+    curvature = float(jax.grad(jax.grad(V_along))(0.0))
+    assert curvature == pytest.approx(1.0 / eps**2, rel=1e-3)

@@ -17,7 +17,7 @@ from pathlib import Path
 #: modules that register further subcommands
 SUBCOMMAND_MODULES = ("quadguard.compare", "quadguard.scenario_file", "quadguard.sweep")
 
-VARIANTS = ("default", "regularised", "printed")
+VARIANTS = ("default", "observer", "regularised", "printed")
 
 
 def enable_compilation_cache() -> None:

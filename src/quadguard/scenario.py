@@ -88,10 +88,19 @@ class Plant(eqx.Module):
 
 
 class Attacker(eqx.Module):
-    """The attacker: ``p_a' = law(Z_a)``, ``Z_a = p - p_a``, from ``p_a0``."""
+    """The attacker: ``p_a' = speed_scale * law(Z_a)``, ``Z_a = p - p_a``, from ``p_a0``.
+
+    ``speed_scale`` (1 by default) scales the law's velocity, so that a sweep can vary
+    the speed of any law with one draw (``--vary 'attacker.speed_scale=uniform(0.7, 1.3)'``).
+    """
 
     law: Callable[[Vec3], Vec3]
     p_a0: Vec3 = eqx.field(converter=_f64)
+    speed_scale: Scalar = eqx.field(converter=_f64, default=1.0)
+
+    def velocity(self, Z_a: Vec3) -> Vec3:
+        """``p_a'`` at the relative position ``Z_a = p - p_a``."""
+        return self.speed_scale * self.law(Z_a)
 
 
 class PositionGains(eqx.Module):

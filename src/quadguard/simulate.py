@@ -64,7 +64,7 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     plant = scenario.plant
     F, tau = plant.actuate(out.F, out.tau)
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
-    p_a_dot = scenario.attacker.law(y.plant.p - y.p_a)
+    p_a_dot = scenario.attacker.velocity(y.plant.p - y.p_a)
     return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot)
 
 

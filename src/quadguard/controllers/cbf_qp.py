@@ -83,6 +83,7 @@ from quadguard.controllers.base import (
     attitude_stage,
     start_command_filter,
 )
+from quadguard.controllers.observer import AttackerObserver, ObserverState
 from quadguard.dynamics import E_Z, PlantState
 from quadguard.errors import QuadguardError
 from quadguard.scenario import Knowledge, Scenario, initial_path_speed
@@ -308,11 +309,9 @@ class CBFQP(AbstractController):
         sddot = -design.position.K_s * (sdot - v_d)
 
         # attacker observer (velocity and acceleration from positions)
-        w = self.observer_bandwidth
-        e_obs = p_a - state.p_a_hat
-        p_a_hat_dot = state.v_a_hat + 3.0 * w * e_obs
-        v_a_hat_dot = state.a_a_hat + 3.0 * w**2 * e_obs
-        a_a_hat_dot = w**3 * e_obs
+        obs_dot = AttackerObserver(self.observer_bandwidth)(
+            p_a, ObserverState(p_a_hat=state.p_a_hat, v_a_hat=state.v_a_hat, a_a_hat=state.a_a_hat)
+        )
 
         u_nom = self.nominal(knowledge, s, sdot, p, v, p_a)
         row = self.constraint(knowledge, s, sdot, sddot, p, v, p_a, state.v_a_hat, state.a_a_hat)
@@ -324,9 +323,9 @@ class CBFQP(AbstractController):
         state_dot = CBFQPState(
             s=sdot,
             sdot=sddot,
-            p_a_hat=p_a_hat_dot,
-            v_a_hat=v_a_hat_dot,
-            a_a_hat=a_a_hat_dot,
+            p_a_hat=obs_dot.p_a_hat,
+            v_a_hat=obs_dot.v_a_hat,
+            a_a_hat=obs_dot.a_a_hat,
             attitude=att.state_dot,
         )
         as_float = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731

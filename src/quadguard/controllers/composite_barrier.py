@@ -31,14 +31,21 @@ materialising the 3 x n x 3 Jacobian.
 Variants (docs/deviations.md argues each):
 
 * ``CompositeBarrier.printed()`` - the consistent reading of the printed law.
-* ``CompositeBarrier()`` (default) - D1: regularised stabilising function with path
-  feed-forward, ``alpha_v = a0 + G_2 (N - G_2^T a0) / (G_2^T G_2 + lambda^2)``,
-  ``a0 = (dp_d/ds) v_d``; D2: command filter on Theta_d; D3: projection of rhohat_J.
+* ``CompositeBarrier.regularised()`` - quadguard 0.1's default: D1, a regularised
+  stabilising function with path feed-forward,
+  ``alpha_v = a0 + G_2 (N - G_2^T a0) / (G_2^T G_2 + lambda^2)``, ``a0 = (dp_d/ds) v_d``;
+  D2, a command filter on Theta_d; D3, the projection of rhohat_J.
+* ``CompositeBarrier()`` (default) - D1-D3 plus D4, the weighted Lyapunov function
+  ``V = k_p V_p + V_v + V_s`` with ``k_p = K_v K_e eps^2`` (the cross terms ``G_2`` of
+  (24), ``g_s`` of (27) and ``G_1`` of (29)-(30) carry k_p), and D5, integral action
+  in the attitude loop.
+* ``CompositeBarrier(attacker_velocity="observer")`` - the default with D6: the attacker
+  velocity from a position observer in place of the RBF network (a study variant).
 """
 
 from __future__ import annotations
 
-from typing import ClassVar, NamedTuple
+from typing import ClassVar, Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -53,6 +60,7 @@ from quadguard.controllers.base import (
     attitude_stage,
     start_command_filter,
 )
+from quadguard.controllers.observer import AttackerObserver, ObserverState
 from quadguard.dynamics import E_Z, PlantState
 from quadguard.scenario import Knowledge, Scenario, initial_path_speed
 
@@ -69,6 +77,7 @@ class CompositeBarrierState(eqx.Module):
     delta_hat: Scalar  # bound of the RBF approximation error     (29)
     mu_m_hat: Scalar  # bound of the attitude-lag/N_1 term       (31)
     attitude: AttitudeState
+    observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
 
 
 class StabilisingFunction(NamedTuple):
@@ -89,13 +98,27 @@ class CompositeBarrier(AbstractController):
         regularisation: ``lambda`` of deviation D1; ``0`` with ``feedforward=False``
             is the minimum-norm inverse of (18) as printed.
         feedforward: add the path feed-forward ``a0 = (dp_d/ds) v_d`` (D1).
-        attitude: the attitude loop (command filter D2, projection D3).
+        barrier_weight: ``k_p`` of D4 (``1`` as printed); ``None`` chooses
+            ``K_v K_e eps^2`` (:meth:`k_p`).
+        attacker_velocity: ``"rbf"``, the network estimate ``What^T B_a`` of the
+            paper, or ``"observer"`` (D6), the estimate of :class:`AttackerObserver`
+            from the measured attacker position.
+        observer: the attacker observer used with ``attacker_velocity="observer"``.
+        attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
 
     regularisation: float = eqx.field(static=True, default=1.0)
     feedforward: bool = eqx.field(static=True, default=True)
     barrier_weight: float | None = eqx.field(static=True, default=None)
+    attacker_velocity: Literal["rbf", "observer"] = eqx.field(static=True, default="rbf")
+    observer: AttackerObserver = AttackerObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
+
+    def __check_init__(self):
+        if self.attacker_velocity not in ("rbf", "observer"):
+            raise ValueError(
+                f"CompositeBarrier.attacker_velocity must be 'rbf' or 'observer'; got {self.attacker_velocity!r}"
+            )
 
     name: ClassVar[str] = "composite_barrier"
     terminates_on_violation: ClassVar[bool] = True
@@ -106,6 +129,7 @@ class CompositeBarrier(AbstractController):
         return cls(
             regularisation=0.0,
             feedforward=False,
+            barrier_weight=1.0,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
@@ -117,7 +141,12 @@ class CompositeBarrier(AbstractController):
     @classmethod
     def variants(cls) -> dict[str, CompositeBarrier]:
         """The named variants, by name (``quadguard run --variant NAME``)."""
-        return {"default": cls(), "regularised": cls.regularised(), "printed": cls.printed()}
+        return {
+            "default": cls(),
+            "observer": cls(attacker_velocity="observer"),
+            "regularised": cls.regularised(),
+            "printed": cls.printed(),
+        }
 
     @property
     def variant(self) -> str:
@@ -135,6 +164,14 @@ class CompositeBarrier(AbstractController):
             return gains.K_v * gains.K_e * knowledge.mission.eps**2
         return jnp.asarray(self.barrier_weight, dtype=jnp.float64)
 
+    def attacker_velocity_estimate(
+        self, knowledge: Knowledge, p: Vec3, p_a: Vec3, W_hat: Float[Array, "n 3"], v_a_obs: Vec3 | None
+    ) -> Vec3:
+        """``What^T B_a(p - p_a)`` (the paper's RBF estimate), or the observer's (D6)."""
+        if self.attacker_velocity == "observer":
+            return v_a_obs
+        return W_hat.T @ knowledge.design.rbf.basis(p - p_a)
+
     # --- Step 1 -------------------------------------------------------------------
 
     def stabilising_function(
@@ -145,8 +182,12 @@ class CompositeBarrier(AbstractController):
         p_a: Vec3,
         W_hat: Float[Array, "n 3"],
         delta_hat: Scalar,
+        v_a_obs: Vec3 | None = None,
     ) -> StabilisingFunction:
-        """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1."""
+        """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1.
+
+        The attacker-velocity estimate is the network's ``What^T B_a(p - p_a)`` (the
+        paper), or the observer's ``v_a_obs`` (D6)."""
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
@@ -154,12 +195,12 @@ class CompositeBarrier(AbstractController):
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         e_a = eta_a(geo.d_a, geo.Omega_a)
         v_d = mission.v_d(s, geo.d_a)
-        B_a = design.rbf.basis(p - p_a)
+        va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_a_obs)
         N = (
             -gains.K_e * e_e**2
             - gains.K_a * e_a**2
             - bg.g_s * v_d
-            + bg.G_1 @ (W_hat.T @ B_a)
+            + bg.G_1 @ va_hat
             - delta_hat * robust_gain(bg.G_1 @ bg.G_1, eps_r)
         )
         G2_sq = bg.G_2 @ bg.G_2
@@ -185,6 +226,7 @@ class CompositeBarrier(AbstractController):
             delta_hat=ic.delta_hat0,
             mu_m_hat=ic.mu_m_hat0,
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
+            observer=self.observer.init(scenario.attacker.p_a0) if self.attacker_velocity == "observer" else None,
         )
         return start_command_filter(self, scenario, state)
 
@@ -202,13 +244,16 @@ class CompositeBarrier(AbstractController):
         s, sdot, W_hat, delta_hat = state.s, state.sdot, state.W_hat, state.delta_hat
         k_p = self.k_p(knowledge)
 
-        def alpha_fn(s_, p_, pa_, W_, dh_):
-            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_)
+        observing = self.attacker_velocity == "observer"
+        v_obs = state.observer.v_a_hat if observing else None
+
+        def alpha_fn(s_, p_, pa_, W_, dh_, vo_):
+            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_)
             return sf.alpha_v, sf
 
         # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v.
         (h_s, H_p, dalpha_dpa), sf = jax.jacfwd(alpha_fn, argnums=(0, 1, 2), has_aux=True)(
-            s, p, p_a, W_hat, delta_hat
+            s, p, p_a, W_hat, delta_hat, v_obs
         )
         H_a = -dalpha_dpa
         alpha_v = sf.alpha_v
@@ -218,7 +263,7 @@ class CompositeBarrier(AbstractController):
         e_a = E_a / d_a
         v_d, (dvd_ds, dvd_dda) = jax.value_and_grad(mission.v_d, argnums=(0, 1))(s, d_a)
         B_a = design.rbf.basis(E_a)
-        va_hat = W_hat.T @ B_a  # the network's estimate of the attacker velocity
+        va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
 
         z_v = v - alpha_v
         z_s = sdot - v_d
@@ -235,13 +280,26 @@ class CompositeBarrier(AbstractController):
             - gains.sigma_delta_a * delta_hat
         )
         c = k_p * sf.G_1 - Ha_T_zv - z_s * dvd_dda * e_a
-        W_dot = -gains.n_wa * jnp.outer(B_a, c) - gains.sigma_wa * W_hat
+        if observing:  # the network is not used: its weights stay where they are
+            W_dot = jnp.zeros_like(W_hat)
+            obs_dot = self.observer(p_a, state.observer)
+        else:
+            W_dot = -gains.n_wa * jnp.outer(B_a, c) - gains.sigma_wa * W_hat
+            obs_dot = None
         mu_m_dot = gains.n_mu_m * robust_gain(z_v @ z_v, eps_r) - gains.sigma_mu_m * state.mu_m_hat
 
-        # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat', exactly.
-        _, dalpha_estimates = jax.jvp(
-            lambda W_, dh_: alpha_fn(s, p, p_a, W_, dh_)[0], (W_hat, delta_hat), (W_dot, delta_dot)
-        )
+        # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat' (+ the observer's
+        # (d alpha_v/d vhat_a) vhat_a' under D6), exactly.
+        if observing:
+            _, dalpha_estimates = jax.jvp(
+                lambda dh_, vo_: alpha_fn(s, p, p_a, W_hat, dh_, vo_)[0],
+                (delta_hat, v_obs),
+                (delta_dot, obs_dot.v_a_hat),
+            )
+        else:
+            _, dalpha_estimates = jax.jvp(
+                lambda W_, dh_: alpha_fn(s, p, p_a, W_, dh_, None)[0], (W_hat, delta_hat), (W_dot, delta_dot)
+            )
 
         # Control law (24)
         u_bar = (
@@ -272,7 +330,13 @@ class CompositeBarrier(AbstractController):
         att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
 
         state_dot = CompositeBarrierState(
-            s=sdot, sdot=sddot, W_hat=W_dot, delta_hat=delta_dot, mu_m_hat=mu_m_dot, attitude=att.state_dot
+            s=sdot,
+            sdot=sddot,
+            W_hat=W_dot,
+            delta_hat=delta_dot,
+            mu_m_hat=mu_m_dot,
+            attitude=att.state_dot,
+            observer=obs_dot,
         )
         signals = {
             "eta_e": sf.eta_e,

@@ -1,0 +1,54 @@
+"""The attacker observer: velocity and acceleration of the attacker from its measured
+position alone.
+
+A third-order linear observer with a triple pole at ``-omega_o``::
+
+    e = p_a - phat_a
+    phat_a' = vhat_a + 3 omega_o e,   vhat_a' = ahat_a + 3 omega_o^2 e,   ahat_a' = omega_o^3 e
+
+The error dynamics ``(s + omega_o)^3 e = s^3 p_a`` pass a constant attacker jerk with an
+error of ``jerk / omega_o^3`` in position and ``3 jerk / omega_o^2`` in velocity, so for a
+smooth attacker the velocity error is bounded, which is what the robust terms of the
+composite barrier need (docs/deviations.md, D6). Started at ``phat_a(0) = p_a(0)``,
+``vhat_a(0) = ahat_a(0) = 0``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+Vec3 = Float[Array, "3"]
+
+
+class ObserverState(eqx.Module):
+    p_a_hat: Vec3  # estimate of the attacker position
+    v_a_hat: Vec3  # ... of its velocity
+    a_a_hat: Vec3  # ... of its acceleration
+
+
+class AttackerObserver(eqx.Module):
+    """Attributes:
+    bandwidth: ``omega_o``, rad/s.
+    """
+
+    bandwidth: float = eqx.field(static=True, default=20.0)
+
+    def __check_init__(self):
+        if not self.bandwidth > 0:
+            raise ValueError(f"AttackerObserver.bandwidth must be positive; got {self.bandwidth!r}")
+
+    def init(self, p_a0: Vec3) -> ObserverState:
+        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)
+        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros(3), a_a_hat=jnp.zeros(3))
+
+    def __call__(self, p_a: Vec3, state: ObserverState) -> ObserverState:
+        """The time derivative of the observer state, given the measured ``p_a``."""
+        w = self.bandwidth
+        e = p_a - state.p_a_hat
+        return ObserverState(
+            p_a_hat=state.v_a_hat + 3.0 * w * e,
+            v_a_hat=state.a_a_hat + 3.0 * w**2 * e,
+            a_a_hat=w**3 * e,
+        )
