@@ -1,53 +1,44 @@
-"""Rerun the ablation and attitude-claim tables of docs/deviations.md.
+"""Rerun the ablation table of docs/deviations.md: the paper run (20 s, actuator limits
+on) under the default composite barrier with each deviation taken out or changed in
+turn, and under the named variants. Prints a Markdown table.
 
-Each row is a full 20 s paper run (about 10-30 s each on a 2-core machine, more
-for the variants that need many steps). Prints Markdown tables.
+A run that fails is capped at 200,000 solver steps (the default cap is 1,000,000), so
+the table takes a few minutes on a 2-core machine.
 
-    .venv/bin/python benchmarks/ablations.py [--only ablations|attitude]
+    .venv/bin/python benchmarks/ablations.py
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 
 import numpy as np
 
 import quadguard as qg
 from quadguard.attitude import AttitudeLoop
 from quadguard.controllers import CompositeBarrier
-from quadguard.scenario import replace
 from quadguard.simulate import simulate
 
 PAPER = qg.scenarios.paper()
+PAPER = dataclasses.replace(PAPER, solver=dataclasses.replace(PAPER.solver, max_steps=200_000))
+D5 = AttitudeLoop(integral_damping=0.5)
 
-ABLATIONS = {
-    "default (D1 + D2 + D3)": (PAPER, CompositeBarrier()),
-    "as printed": (PAPER, CompositeBarrier.printed()),
-    "D1 without a0 (lambda = 1), D2, D3": (PAPER, CompositeBarrier(feedforward=False)),
-    "D1 without lambda (a0 only), D2, D3": (PAPER, CompositeBarrier(regularisation=0.0)),
-    "printed (18), D2, D3": (PAPER, CompositeBarrier(regularisation=0.0, feedforward=False)),
-    "D1, D3, no command filter": (PAPER, CompositeBarrier(attitude=AttitudeLoop(command_filter=None))),
-    "D1, D2, no projection": (PAPER, CompositeBarrier(attitude=AttitudeLoop(rho_projection=False))),
-}
-
-
-def _gain(name, value):
-    return replace(PAPER, lambda s: getattr(s.design.position, name), value)
-
-
-ATTITUDE = {
-    "none (default)": (PAPER, CompositeBarrier()),
-    "K_v = 2": (_gain("K_v", 2.0), CompositeBarrier()),
-    "K_v = 5": (_gain("K_v", 5.0), CompositeBarrier()),
-    "K_v = 15": (_gain("K_v", 15.0), CompositeBarrier()),
-    "rhohat_J(0) = 16": (replace(PAPER, lambda s: s.initial.rho_J_hat0, 16.0), CompositeBarrier()),
-    "eps_r = 0.01": (replace(PAPER, lambda s: s.design.eps_r, 0.01), CompositeBarrier()),
-    "eps_tau = 0.05": (PAPER, CompositeBarrier(attitude=AttitudeLoop(eps_tau=0.05))),
-    "eps_tau = 0.03": (PAPER, CompositeBarrier(attitude=AttitudeLoop(eps_tau=0.03))),
-    "rho_min = 1": (PAPER, CompositeBarrier(attitude=AttitudeLoop(rho_min=1.0))),
-    "w = 40 rad/s": (PAPER, CompositeBarrier(attitude=AttitudeLoop(command_filter=40.0))),
-    "w = 10 rad/s": (PAPER, CompositeBarrier(attitude=AttitudeLoop(command_filter=10.0))),
-    "lambda = 0.1": (PAPER, CompositeBarrier(regularisation=0.1)),
+ROWS = {
+    "default (D1-D5)": CompositeBarrier(),
+    "as printed": CompositeBarrier.printed(),
+    "regularised (D1-D3, quadguard 0.1's default)": CompositeBarrier.regularised(),
+    "D4 off (k_p = 1), D5 on": CompositeBarrier(barrier_weight=1.0),
+    "D4 with k_p = 0.05": CompositeBarrier(barrier_weight=0.05),
+    "D4 with k_p = 0.01": CompositeBarrier(barrier_weight=0.01),
+    "D5 off": CompositeBarrier(attitude=AttitudeLoop()),
+    "D5 with zeta_I = 1 (k_I = k^2/4)": CompositeBarrier(attitude=AttitudeLoop(integral_damping=1.0)),
+    "D5 with zeta_I = 0.707 (k_I = k^2/2)": CompositeBarrier(attitude=AttitudeLoop(integral_damping=2**-0.5)),
+    "D5 off, eps_tau = 0.01 instead": CompositeBarrier(attitude=AttitudeLoop(eps_tau=0.01)),
+    "D1 without a0": CompositeBarrier(feedforward=False),
+    "D1 without lambda": CompositeBarrier(regularisation=0.0),
+    "D2 off (no command filter, so no D5)": CompositeBarrier(attitude=AttitudeLoop(command_filter=None)),
+    "D3 off": CompositeBarrier(attitude=dataclasses.replace(D5, rho_projection=False)),
+    "D6 on (the 'observer' variant)": CompositeBarrier(attacker_velocity="observer"),
 }
 
 
@@ -55,41 +46,25 @@ def _outcome(r):
     return "completes" if r.ok else f"stops at {r.t[-1]:.2f} s ({r.status})"
 
 
-def ablations():
-    print("| variant | outcome | min d_a - Omega_a | min Omega_H - d_e | min d_e - eps |")
-    print("|---|---|---|---|---|")
-    for name, (sc, ctrl) in ABLATIONS.items():
-        r = simulate(sc, ctrl)
-        S = r.signals
+def main():
+    mg = float(PAPER.plant.m * PAPER.plant.g)
+    print(
+        "| variant | outcome | steps | min d_a - Omega_a | min Omega_H - d_e | min d_e - eps | d_e(20) "
+        "| peak F / m g | min u_3 (N) | attitude error t >= 10 s (roll, pitch, yaw) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, ctrl in ROWS.items():
+        r = simulate(PAPER, ctrl)
+        S, t = r.signals, r.t
+        err = np.abs(S["Theta"] - S["Theta_d"])[t >= 10.0]
+        att = ", ".join(f"{x:.3f}" for x in err.max(axis=0)) if r.ok else "-"
+        d_e = f"{S['d_e'][-1]:.3f}" if r.ok else "-"
         print(
-            f"| {name} | {_outcome(r)} | {S['margin_safety'].min():.3g} | "
-            f"{S['margin_upper'].min():.3g} | {S['margin_lower'].min():.3g} |",
+            f"| {name} | {_outcome(r)} | {r.num_steps} | {S['margin_safety'].min():.3g} | "
+            f"{S['margin_upper'].min():.3g} | {S['margin_lower'].min():.3g} | {d_e} | "
+            f"{S['F'].max() / mg:.3g} | {S['ctrl_u3'].min():.3g} | {att} |",
             flush=True,
         )
-
-
-def attitude():
-    print("| change | outcome | peak F (N) | error t >= 10 s | t >= 12 s |")
-    print("|---|---|---|---|---|")
-    for name, (sc, ctrl) in ATTITUDE.items():
-        r = simulate(sc, ctrl)
-        S, t = r.signals, r.t
-        err = np.abs(S["Theta"] - S["Theta_d"])
-        cols = []
-        for a in (10.0, 12.0):
-            cols.append(", ".join(f"{x:.3g}" for x in err[t >= a].max(axis=0)) if r.ok else "-")
-        peak = f"{S['F'].max():.0f}" if r.ok else "-"
-        print(f"| {name} | {_outcome(r)} | {peak} | {cols[0]} | {cols[1]} |", flush=True)
-
-
-def main():
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--only", choices=["ablations", "attitude"])
-    args = ap.parse_args()
-    if args.only in (None, "ablations"):
-        ablations()
-    if args.only in (None, "attitude"):
-        attitude()
 
 
 if __name__ == "__main__":

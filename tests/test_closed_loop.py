@@ -1,6 +1,6 @@
 """The paper's claims for its controller, checked over the closed loop of the
-default `make run` (Section VI scenario, default composite-barrier variant), and
-the documented failure of the law as printed."""
+default `make run` (Section VI scenario, default composite-barrier variant, actuator
+limits on), and the documented failure of the law as printed."""
 
 import numpy as np
 import pytest
@@ -57,27 +57,33 @@ def test_final_thrust_near_hover(paper_summary):
     assert abs(paper_summary["final_thrust"] - mg) < 0.1 * mg
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "known shortfall of the paper's design (docs/deviations.md, 'Attitude claim'): the d_e "
-        "bounce reverses the thrust vector (u_3 < 0) until ~11.5 s, so Theta_d jumps at 10.03 s "
-        "(1.08 rad), and the 0.15 N m yaw disturbance leaves 0.12 rad against the torque law (40)"
-    ),
-)
 def test_attitude_error_small_over_second_half(paper_summary):
-    """Theorem 5.2: |Theta - Theta_d| below 0.05 rad over the second half."""
+    """Theorem 5.2: |Theta - Theta_d| below 0.05 rad over the second half, in each axis
+    (D4 removes the d_e bounce that reversed the thrust, D5 the yaw floor)."""
     assert paper_summary["max_attitude_error_last_half"] < 0.05
+    assert max(paper_summary["max_attitude_error_last_half_per_axis"]) < 0.05
 
 
-def test_attitude_converges_after_the_encounter_in_roll_and_pitch(paper_run):
-    """What does hold: once the d_e bounce has died out (t >= 12 s), roll and pitch
-    track Theta_d within 0.05 rad; yaw stays within 0.15 rad (the disturbance floor)."""
-    S, t = paper_run.signals, paper_run.t
-    late = t >= 12.0
-    err = np.abs(S["Theta"] - S["Theta_d"])[late]
-    assert err[:, 0].max() < 0.05 and err[:, 1].max() < 0.05
-    assert err[:, 2].max() < 0.15
+def test_thrust_stays_near_hover_and_upright(paper_run, paper_summary):
+    """No thrust spike: F <= 1.5 m g demanded and delivered, and u_3 > 0 throughout, so
+    (57)-(59) are always defined."""
+    mg = paper_summary["hover_thrust"]
+    assert paper_summary["peak_thrust"] <= 1.5 * mg
+    assert paper_summary["peak_thrust_delivered"] <= 1.5 * mg
+    assert paper_summary["min_u3"] > 0
+    assert np.all(paper_run.signals["ctrl_u3"] > 0)
+
+
+def test_thrust_limit_never_acts_on_the_paper_run(paper_summary):
+    thrust = paper_summary["saturation"]["thrust"]
+    assert thrust["limit"] == pytest.approx(2 * paper_summary["hover_thrust"])
+    assert thrust["time_saturated_s"] == 0.0
+    assert thrust["peak_demanded"] == pytest.approx(thrust["peak_delivered"])
+
+
+def test_the_run_costs_what_the_physics_asks(paper_run):
+    """Without the bounce the solver needs no microsecond steps: under 10,000 steps."""
+    assert paper_run.num_steps < 10_000
 
 
 def test_summary_reports_the_solver(paper_summary):

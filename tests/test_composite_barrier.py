@@ -25,6 +25,7 @@ import pytest
 from quadguard import barrier, scenarios
 from quadguard.attitude import robust_gain
 from quadguard.controllers import CompositeBarrier, CompositeBarrierState
+from quadguard.controllers.observer import ObserverState
 from quadguard.dynamics import E_Z, PlantState
 
 SC = scenarios.paper()
@@ -69,6 +70,13 @@ def random_state(seed, controller):
         delta_hat=jnp.asarray(r.uniform(0.0, 0.5)),
         mu_m_hat=jnp.asarray(r.uniform(0.0, 0.5)),
         attitude=_attitude_init(controller),
+        observer=None
+        if controller.attacker_velocity == "rbf"
+        else ObserverState(
+            p_a_hat=p_a + jnp.asarray(r.normal(size=3) * 0.01),
+            v_a_hat=jnp.asarray(r.normal(size=3)),
+            a_a_hat=jnp.asarray(r.normal(size=3)),
+        ),
     )
     plant = PlantState(
         p=p, v=jnp.asarray(r.normal(size=3)), Theta=jnp.asarray(r.normal(size=3) * 0.1), omega=jnp.zeros(3)
@@ -78,8 +86,8 @@ def random_state(seed, controller):
     return plant, p_a, state, pa_dot, N1
 
 
-def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh):
-    sf = controller.stabilising_function(KN, s, p, p_a, W, dh)
+def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None):
+    sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo)
     d_a = jnp.linalg.norm(p - p_a)
     z_v = v - sf.alpha_v
     z_s = sdot - KN.mission.v_d(s, d_a)
@@ -93,17 +101,20 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     pddot = G * E_Z - out.u / M_MASS + N1 / M_MASS  # perfect thrust vector: F R e_z = u
     primals = (st.s, st.sdot, plant.p, plant.v, p_a, st.W_hat, st.delta_hat)
     tangents = (st.sdot, dst.sdot, plant.v, pddot, pa_dot, dst.W_hat, dst.delta_hat)
+    vo = None
+    if st.observer is not None:  # D6: the observer's estimate is a state with a known rate
+        vo = st.observer.v_a_hat
+        primals, tangents = primals + (vo,), tangents + (dst.observer.v_a_hat,)
     _, lhs = jax.jvp(lambda *a: lyapunov_sum(ctrl, *a), primals, tangents)
 
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
     E_a = plant.p - p_a
     d_a = jnp.linalg.norm(E_a)
     v_d, (_, vd_da) = jax.value_and_grad(KN.mission.v_d, argnums=(0, 1))(st.s, d_a)
-    H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat).alpha_v)(p_a)
+    H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo).alpha_v)(p_a)
     z_v = plant.v - sf.alpha_v
     z_s = st.sdot - v_d
-    B_a = SC.design.rbf.basis(E_a)
-    Delta = pa_dot - st.W_hat.T @ B_a
+    Delta = pa_dot - ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
     k_p = ctrl.k_p(KN)
     c = k_p * sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
     w = H_a.T @ z_v
@@ -142,10 +153,11 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
     lambda^2 term of D1 for the default variant."""
     ctrl = VARIANTS[variant]
     plant, p_a, st, _, _ = random_state(50 + seed, ctrl)
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
+    vo = None if st.observer is None else st.observer.v_a_hat
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
     d_a = jnp.linalg.norm(plant.p - p_a)
     v_d = KN.mission.v_d(st.s, d_a)
-    va_hat = st.W_hat.T @ SC.design.rbf.basis(plant.p - p_a)
+    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
     _, Vp_dot = jax.jvp(
         lambda s, p, q: barrier.composite_barrier(KN.mission, s, p, q),
         (st.s, plant.p, p_a),

@@ -102,3 +102,26 @@ def test_paper_file_run_equals_builtin_run(cli_runs, capsys):
     assert list(from_file.dtype.names) == names
     for k, name in enumerate(names):
         np.testing.assert_allclose(from_file[name], rows[:, k], rtol=1e-9, atol=1e-9, err_msg=name)
+
+
+ZOO = sorted((EXAMPLES / "zoo").glob("*.toml"))
+
+
+def test_the_zoo_has_eight_scenarios_of_several_vehicles():
+    assert len(ZOO) >= 8
+    masses = {float(load_scenario(p).plant.m) for p in ZOO}
+    assert min(masses) >= 1.5 and max(masses) <= 6.0 and len(masses) >= 5
+    assert all(float(load_scenario(p).mission.eps) == 0.05 for p in ZOO)
+    # every zoo vehicle has actuator limits, F_max = 2 m g
+    for p in ZOO:
+        plant = load_scenario(p).plant
+        assert float(plant.F_max) == pytest.approx(2 * float(plant.m) * float(plant.g), rel=1e-3)
+        assert np.all(np.isfinite(np.asarray(plant.tau_max)))
+
+
+@pytest.mark.parametrize("path", ZOO, ids=[p.stem for p in ZOO])
+def test_zoo_scenario_is_valid_and_feasible(path, capsys):
+    assert cli.main(["scenario", "check", str(path)]) == 0
+    capsys.readouterr()
+    feas = feasibility(load_scenario(path))
+    assert not feas.problems and not feas.warnings

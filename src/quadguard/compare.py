@@ -441,6 +441,119 @@ def write_comparison_figures(results: Mapping[str, SimulationResult], out: Path)
 # --- command line ----------------------------------------------------------------------
 
 
+# --- several scenarios: the matrix ------------------------------------------------------
+
+#: the columns of a matrix cell (keys of a comparison entry)
+MATRIX_KEYS: tuple[str, ...] = (
+    "status",
+    "duration_s",
+    "min_safety_margin",
+    "min_upper_margin",
+    "min_lower_margin",
+    "peak_thrust",
+    "peak_thrust_delivered",
+)
+
+
+def expand_scenarios(items: Sequence[str]) -> list[str]:
+    """Scenario arguments: built-in names, ``.toml`` files, or folders of ``.toml`` files
+    (sorted), in the order given.
+
+    Raises:
+        QuadguardError: a folder without scenario files.
+    """
+    out: list[str] = []
+    for item in items:
+        path = Path(item)
+        if path.is_dir():
+            files = sorted(path.glob("*.toml"))
+            if not files:
+                raise QuadguardError(f"folder '{item}' holds no scenario file (*.toml); give files or a built-in name")
+            out.extend(str(f) for f in files)
+        else:
+            out.append(item)
+    return out
+
+
+def matrix_cell(entry: Mapping[str, Any], hover_thrust: float, F_max: float) -> dict[str, Any]:
+    """One controller on one scenario: completion, the three margins, peak thrust."""
+    cell = {k: entry.get(k) for k in MATRIX_KEYS}
+    cell["completed"] = entry["status"] == "completed"
+    cell["hover_thrust"] = hover_thrust
+    cell["F_max"] = F_max if math.isfinite(F_max) else None
+    cell["kept_every_constraint"] = cell["completed"] and all(
+        entry[k] is not None and entry[k] > 0 for k in ("min_safety_margin", "min_upper_margin", "min_lower_margin")
+    )
+    cell["message"] = entry["message"]
+    return cell
+
+
+def matrix_markdown(matrix: Mapping[str, Any]) -> str:
+    """The controller-by-scenario matrix as a Markdown table, one row per scenario and
+    controller: completion, the margins (negative: violated) and peak thrust / m g."""
+    lines = [
+        "| scenario | controller | outcome | min d_a - Omega_a (m) | min Omega_H - d_e (m) | min d_e - eps (m) "
+        "| peak F / m g (demanded, delivered) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in matrix["scenarios"]:
+        for label in matrix["controllers"]:
+            c = matrix["cells"][name][label]
+            if c["kept_every_constraint"]:
+                outcome = "completes, every constraint kept"
+            elif c["completed"]:
+                outcome = "completes, a constraint broken"
+            else:
+                outcome = f"stops at {c['duration_s']:.2f} s ({c['status']})"
+            mg = c["hover_thrust"]
+            pk = c["peak_thrust"]
+            pkd = c["peak_thrust_delivered"]
+            thrust = "-" if pk is None else f"{pk / mg:.3g}, {pkd / mg:.3g}"
+            lines.append(
+                f"| {_md_escape(name)} | {_md_escape(label)} | {outcome} | {_fmt(c['min_safety_margin'], 3)} "
+                f"| {_fmt(c['min_upper_margin'], 3)} | {_fmt(c['min_lower_margin'], 3)} | {thrust} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def run_matrix(
+    scenario_names: Sequence[str],
+    specs: Sequence[ControllerSpec],
+    out: Path,
+    *,
+    duration: float | None = None,
+    figures: bool = True,
+    progress=None,
+) -> dict[str, Any]:
+    """:func:`run_comparison` on every scenario, each into ``out/<scenario>``, and the
+    matrix ``out/matrix.json`` / ``out/matrix.md`` over all of them."""
+    from quadguard import io, scenarios
+
+    out = Path(out)
+    loaded = [scenarios.load(name, duration=duration) for name in scenario_names]  # bad input fails first
+    seen: set[str] = set()
+    for sc in loaded:
+        if sc.name in seen:
+            raise QuadguardError(f"scenario name '{sc.name}' appears twice; the matrix needs distinct names")
+        seen.add(sc.name)
+    cells: dict[str, dict[str, Any]] = {}
+    for sc in loaded:
+        _, comparison = run_comparison(sc, specs, out / sc.name, figures=figures, progress=progress)
+        mg = float(sc.plant.m * sc.plant.g)
+        cells[sc.name] = {
+            label: matrix_cell(comparison["results"][label], mg, float(sc.plant.F_max))
+            for label in comparison["controllers"]
+        }
+    matrix = {
+        "scenarios": [sc.name for sc in loaded],
+        "controllers": [spec.label for spec in specs],
+        "cells": cells,
+    }
+    io.write_json(out / "matrix.json", matrix)
+    io.atomic_write_text(out / "matrix.md", matrix_markdown(matrix))
+    return matrix
+
+
 def _cmd_compare(args) -> int:
     from rich.console import Console
 
@@ -449,9 +562,21 @@ def _cmd_compare(args) -> int:
 
     console = Console(stderr=True)
     specs = parse_controllers(args.controllers)
-    scenario = scenarios.load(args.scenario, duration=args.duration)
+    names = expand_scenarios(args.scenario)
     enable_compilation_cache()
     out = Path(args.out)
+    if len(names) > 1:
+        matrix = run_matrix(
+            names, specs, out, duration=args.duration, figures=not args.no_figures,
+            progress=lambda msg: console.print(msg),
+        )
+        print((out / "matrix.md").read_text())
+        print(f"wrote {out}/matrix.json, matrix.md and one comparison folder per scenario")
+        ended = [
+            (n, lab) for n in matrix["scenarios"] for lab in matrix["controllers"] if not matrix["cells"][n][lab]["completed"]
+        ]
+        return 1 if ended else 0
+    scenario = scenarios.load(names[0], duration=args.duration)
     _, comparison = run_comparison(
         scenario, specs, out, figures=not args.no_figures, progress=lambda msg: console.print(msg)
     )
@@ -464,18 +589,25 @@ def _cmd_compare(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register ``quadguard compare``."""
-    from quadguard.cli import add_scenario_options
-
     p = subparsers.add_parser(
         "compare",
         help="run several controllers on one scenario and compare them",
         description=(
             "Run each controller on the same scenario and plant; write comparison.json, "
             "comparison.md, the Fig. 4 analogue, trajectory overlays and one run folder per controller. "
-            "Exit code 1 when a run ended early."
+            "Given several scenarios (or a folder, e.g. examples/zoo), do that for each and write the "
+            "controller-by-scenario matrix. Exit code 1 when a run ended early."
         ),
     )
-    add_scenario_options(p)
+    p.add_argument(
+        "--scenario",
+        nargs="+",
+        default=["paper"],
+        metavar="SCENARIO",
+        help="built-in names, scenario files (.toml) or folders of them; more than one writes the "
+        "controller-by-scenario matrix (matrix.md, matrix.json)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: each scenario's)")
     p.add_argument(
         "--controllers",
         nargs="+",
@@ -495,6 +627,9 @@ __all__ = [
     "add_parser",
     "comparison_entry",
     "comparison_markdown",
+    "expand_scenarios",
+    "matrix_markdown",
+    "run_matrix",
     "parse_controllers",
     "plot_margin_comparison",
     "run_comparison",

@@ -116,9 +116,9 @@ PAPER_DRAG_RATIO_M = 0.016
 
 def paper_actuator_limits(m: float = 4.0, g: float = 9.81) -> tuple[float, tuple[float, float, float]]:
     """``(F_max, tau_max)`` of the paper's vehicle: ``2 m g`` and
-    ``(l m g / 2, l m g / 2, kappa m g)``."""
-    rp = PAPER_ARM_M * m * g / 2.0
-    return 2.0 * m * g, (rp, rp, PAPER_DRAG_RATIO_M * m * g)
+    ``(l m g / 2, l m g / 2, kappa m g)``, torques rounded to 1 mN m."""
+    rp = round(PAPER_ARM_M * m * g / 2.0, 3)
+    return 2.0 * m * g, (rp, rp, round(PAPER_DRAG_RATIO_M * m * g, 3))
 
 
 def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scenario:
