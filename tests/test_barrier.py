@@ -121,3 +121,34 @@ def test_gradients_are_jittable_and_vmappable():
     for k in range(4):
         single = barrier.barrier_gradients(mission, s[k], p[k], pa[k])
         np.testing.assert_allclose(batched.G_2[k], single.G_2, rtol=1e-12)
+
+
+def test_admissible_margin_with_a_far_attacker_is_half_the_tube():
+    """Far from the attacker the best position sits mid-way between eps and Omega_H:
+    the room is (Omega_H - eps) / 2."""
+    from quadguard.barrier import admissible_margin
+
+    mission = scenarios.paper().mission
+    s = jnp.asarray(4.0)
+    p_a = mission.p_d(s, jnp.asarray(1e4)) + jnp.array([1e4, 0.0, 0.0])
+    room = float(admissible_margin(mission, s, p_a, r_max=10.0, n=4001))
+    expected = (float(mission.Omega_H(s, jnp.asarray(1e4))) - float(mission.eps)) / 2
+    assert room == pytest.approx(expected, abs=5e-3)
+
+
+def test_admissible_margin_is_negative_when_the_constraints_exclude_each_other():
+    """An attacker sitting on a fixed path whose tube (1 m) lies inside its safety ball
+    (5 m): no position keeps both, and the room is -2 m (at d_e = d_a = 3 m)."""
+    from quadguard.barrier import admissible_margin
+    from quadguard.scenario import Mission
+
+    mission = Mission(
+        p_d=lambda s, d_a: jnp.zeros(3),
+        v_d=lambda s, d_a: jnp.asarray(1.0),
+        Omega_a=lambda s: jnp.asarray(5.0),
+        Omega_H=lambda s, d_a: jnp.asarray(1.0),
+        psi_d=lambda t: jnp.asarray(0.0),
+        eps=0.05,
+    )
+    room = float(admissible_margin(mission, jnp.asarray(0.0), jnp.zeros(3), r_max=10.0, n=1001))
+    assert room == pytest.approx(-2.0, abs=1e-2)

@@ -94,12 +94,18 @@ def test_summary_reports_the_solver(paper_summary):
 
 def test_law_as_printed_fails_on_the_paper_scenario():
     """The consistent reading of the printed law does not survive Section VI: the
-    attitude lag drives d_e to Omega_H near t = 3.1 s (docs/deviations.md). The run
-    ends early, keeps what it computed, and says why."""
-    r = qg.simulate(qg.scenarios.paper(duration=6.0), CompositeBarrier.printed())
-    assert r.status in {"constraint_violated", "step_size_collapsed", "non_finite"}
-    assert 2.5 < r.t[-1] < 4.0
-    assert r.t.size > 100 and np.all(np.isfinite(r.signals["p"]))
-    # what ends it is the upper performance bound
-    assert r.signals["margin_upper"][-1] < 0.01
-    assert "t = 3." in r.message
+    attitude lag drives d_e onto Omega_H (docs/deviations.md). Without actuator limits
+    a thrust spike throws it there at t = 3.10 s; with the paper vehicle's limits it
+    lasts to about 7.4 s. The run ends early, keeps what it computed, and says why."""
+    from quadguard.scenario import replace
+
+    unlimited = replace(qg.scenarios.paper(duration=6.0), lambda s: s.plant.F_max, float("inf"))
+    unlimited = replace(unlimited, lambda s: s.plant.tau_max, np.full(3, np.inf))
+    for sc, window in ((unlimited, (2.5, 4.0)), (qg.scenarios.paper(duration=10.0), (6.0, 9.0))):
+        r = qg.simulate(sc, CompositeBarrier.printed())
+        assert r.status in {"constraint_violated", "step_size_collapsed", "non_finite"}
+        assert window[0] < r.t[-1] < window[1], r.message
+        assert r.t.size > 100 and np.all(np.isfinite(r.signals["p"]))
+        # what ends it is the upper performance bound
+        assert r.signals["margin_upper"][-1] < 0.01
+        assert f"t = {r.t[-1]:.4f} s" in r.message

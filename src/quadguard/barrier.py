@@ -103,3 +103,31 @@ def margins(geo: Geometry, eps: Scalar) -> dict[str, Scalar]:
         "lower": geo.d_e - eps,
         "bound": geo.Omega_H - 2.0 * eps,
     }
+
+
+def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.0, n: int = 401) -> Scalar:
+    """How much room the constraints leave at one instant, whatever the vehicle does:
+    ``max_p min(d_a - Omega_a, Omega_H - d_e, d_e - eps)`` over positions ``p``, for the
+    path parameter ``s`` and the attacker at ``p_a``. Negative: no position satisfies
+    every constraint (the scenario asks the impossible there), whatever the controller.
+
+    For a given tracking distance ``d_e = r`` the attacker distance is largest on the
+    ray from ``p_a`` through ``p_d`` (triangle inequality), and ``Omega_a`` does not
+    depend on ``p`` while ``Omega_H`` is evaluated at that ``d_a``; so the maximum is a
+    search over ``r`` on that ray (``n`` points in ``[0, r_max]``), with ``p_d(s, d_a)``
+    and ``d_a`` made consistent by three fixed-point passes. Where ``Omega_H`` falls
+    with ``d_a`` (an environment-aware funnel) the ray is where the maximum lies;
+    exact when ``p_d`` does not depend on ``d_a``. A positive value is certified (the
+    point on the ray is admissible); a negative one means no admissible point lies on
+    that ray.
+    """
+    Omega_a = mission.Omega_a(s)
+    r = jnp.linspace(0.0, r_max, n)
+
+    def at(r_):
+        d_a = jnp.linalg.norm(mission.p_d(s, jnp.asarray(10.0)) - p_a) + r_
+        for _ in range(3):
+            d_a = jnp.linalg.norm(mission.p_d(s, d_a) - p_a) + r_
+        return jnp.minimum(jnp.minimum(d_a - Omega_a, mission.Omega_H(s, d_a) - r_), r_ - mission.eps)
+
+    return jnp.max(jax.vmap(at)(r))

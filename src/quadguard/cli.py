@@ -65,6 +65,11 @@ def print_summary_table(summary: dict, console=None) -> None:
             return f"{x:.4g}"
         return str(x)
 
+    sat = summary["saturation"]["thrust"]
+
+    def _pair(a, b):
+        return f"{fmt(a)} / {fmt(b)}"
+
     rows = [
         ("status", summary["status"]),
         ("simulated time (s)", summary["duration_s"]),
@@ -75,7 +80,11 @@ def print_summary_table(summary: dict, console=None) -> None:
         ("final d_e (m)", summary["final_tracking_error"]),
         ("final |sdot - v_d|", summary["final_speed_error"]),
         ("final thrust F (N)", summary["final_thrust"]),
+        ("peak thrust demanded / delivered (N)", _pair(summary["peak_thrust"], summary["peak_thrust_delivered"])),
+        ("thrust limit F_max (N), time saturated (s)", _pair(sat["limit"], sat["time_saturated_s"])),
+        ("min u_3 (N)", summary.get("min_u3")),
         ("max attitude error, 2nd half (rad)", summary["max_attitude_error_last_half"]),
+        ("least room the constraints left (m)", summary["admissible_room"]["min_margin"]),
         ("solver steps", summary["solver"]["num_steps"]),
         ("compile time (s)", summary["compile_time_s"]),
         ("wall time (s)", summary["wall_time_s"]),
@@ -85,6 +94,13 @@ def print_summary_table(summary: dict, console=None) -> None:
     console.print(table)
     if summary["status"] != "completed":
         console.print(f"[bold red]run ended early:[/] {summary['message']}")
+        room = summary["admissible_room"]
+        if room["first_infeasible_t"] is not None:
+            console.print(
+                f"[bold red]the scenario left no admissible position[/] from t = {room['first_infeasible_t']:.2f} s "
+                f"(short by {-room['min_margin']:.3g} m at t = {room['t_min_margin']:.2f} s): "
+                "no controller could keep every constraint there"
+            )
 
 
 def run_and_write(scenario, controller, out: Path, *, figures: bool = True, quiet: bool = False):

@@ -65,6 +65,33 @@ def saturation(result: SimulationResult) -> dict[str, Any]:
     return out
 
 
+def admissible_room(result: SimulationResult) -> dict[str, Any]:
+    """The room the constraints leave along the run, whatever the vehicle does
+    (:func:`quadguard.barrier.admissible_margin` at each saved ``(s, p_a)``): its minimum,
+    when, and the first time it was negative (no admissible position: the scenario asks
+    the impossible there, for any controller)."""
+    import jax
+    import jax.numpy as jnp
+
+    from quadguard.barrier import admissible_margin
+
+    S, t = result.signals, result.t
+    mission = result.scenario.mission
+    r_max = float(min(50.0, np.nanmax(S["Omega_H"]) + 1.0))
+    room = np.asarray(
+        jax.jit(jax.vmap(lambda s, pa: admissible_margin(mission, s, pa, r_max=r_max)))(
+            jnp.asarray(S["s"]), jnp.asarray(S["p_a"])
+        )
+    )
+    i = int(np.nanargmin(room))
+    negative = np.flatnonzero(room < 0)
+    return {
+        "min_margin": _f(room[i]),
+        "t_min_margin": float(t[i]),
+        "first_infeasible_t": float(t[negative[0]]) if negative.size else None,
+    }
+
+
 def _finite_all(signals: dict[str, np.ndarray]) -> bool:
     return all(np.all(np.isfinite(v)) for v in signals.values())
 
@@ -103,6 +130,7 @@ def summary(result: SimulationResult) -> dict[str, Any]:
         "peak_thrust_delivered": _f(S["F_delivered"].max()),
         "peak_torque": _f(np.abs(S["tau"]).max()),
         "saturation": saturation(result),
+        "admissible_room": admissible_room(result),
         "max_attitude_error_last_half": _f(att_err[half].max()),
         "max_attitude_error_last_half_per_axis": [_f(x) for x in att_err[half].max(axis=0)],
         "path_progress": _f(S["s"][-1]),
@@ -145,4 +173,4 @@ def control_effort(result: SimulationResult) -> dict[str, float]:
     }
 
 
-__all__ = ["MARGIN_TEXT", "control_effort", "saturation", "summary", "violation_intervals"]
+__all__ = ["MARGIN_TEXT", "admissible_room", "control_effort", "saturation", "summary", "violation_intervals"]
