@@ -21,6 +21,10 @@ speed):
   report split and its peak RSS.
 * ``sweep_full_horizon`` - the batched program over the full 20-s horizon at a small
   batch, the measured rate and (labelled as such) what it implies for 1000 runs.
+* ``paper_run_steps`` - the solver steps of the 20-s paper run (the controller's cost,
+  not the solver's: see docs/numerics.md).
+* ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
+  paper's full 20-s horizon in a fresh process, with its violation rates.
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
 Prints a table and writes the same numbers, the machine description and notes to
@@ -51,6 +55,8 @@ VARY = (
 )
 TARGETS = {
     "paper_run_wall_s": ("<=", 1.0),
+    "paper_run_steps": ("<", 10_000),
+    "sweep_1000_T20_wall_s": ("<=", 120.0),
     "compile_warm_s": ("<", 5.0),
     "sweep_1000_wall_s": ("<=", 60.0),
     "peak_rss_mb": ("<", 4096.0),
@@ -218,11 +224,11 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0) -> dict:
     return out
 
 
-def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int) -> dict:
+def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int, tag: str = "") -> dict:
     """The whole `quadguard sweep` command in a fresh process with a cold cache."""
-    cache = tmp / "cache-sweep"
+    cache = tmp / f"cache-sweep{tag}"
     env = {**env, "QUADGUARD_CACHE_DIR": str(cache)}
-    out = tmp / "sweep-1000"
+    out = tmp / f"sweep-1000{tag}"
     args = ["sweep", "--scenario", "paper", "--duration", str(horizon), "--n", str(n), "--seed", "0",
             "--out", str(out), "--quiet"]
     for v in VARY:
@@ -252,6 +258,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="bench.json")
     parser.add_argument("--sweep-horizon", type=float, default=2.0, help="horizon of the sweep benchmarks, s")
     parser.add_argument("--full-horizon-batch", type=int, default=8, help="batch of the 20-s sweep measurement (0: skip)")
+    parser.add_argument("--skip-sweep-T20", action="store_true", help="skip the 1000-run sweep at the full 20-s horizon")
     parser.add_argument("--batches", default="1,64,1024")
     parser.add_argument("--smoke", action="store_true", help="tiny settings to check the script itself (numbers meaningless)")
     args = parser.parse_args(argv)
@@ -280,6 +287,10 @@ def main(argv=None) -> int:
         sweep = bench_sweep(args.sweep_horizon, batches)
         print("sweep of 1000 runs (CLI) ...", flush=True)
         s1000 = bench_sweep_cli(tmp, env, args.sweep_horizon, n_sweep)
+        s1000_T20 = None
+        if not args.skip_sweep_T20:
+            print(f"sweep of {n_sweep} runs (CLI) at the full {duration:g}-s horizon ...", flush=True)
+            s1000_T20 = bench_sweep_cli(tmp, env, duration, n_sweep, tag="-T20")
         full = None
         if args.full_horizon_batch > 0:
             print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
@@ -293,6 +304,8 @@ def main(argv=None) -> int:
             "compile_cold_s_EQX_ON_ERROR_nan": comp_nan["cold"]["compile_s"],
             "compile_warm_s_EQX_ON_ERROR_nan": comp_nan["warm"]["compile_s"],
             "paper_run_wall_s": prof["integration_wall_best_s"],
+            "paper_run_steps": prof["num_steps"],
+            "sweep_1000_T20_wall_s": None if s1000_T20 is None else s1000_T20["wall_s"],
             "paper_realtime_factor": duration / prof["integration_wall_best_s"],
             "paper_duration_s": duration,
             "sweep_horizon_s": args.sweep_horizon,
@@ -307,6 +320,7 @@ def main(argv=None) -> int:
                 "profile": prof,
                 "sweep": sweep,
                 "sweep_1000": s1000,
+                "sweep_1000_T20": s1000_T20,
                 "sweep_full_horizon": (
                     None
                     if full is None
@@ -325,6 +339,8 @@ def main(argv=None) -> int:
     checks = {}
     for key, (op, limit) in TARGETS.items():
         value = result[key]
+        if value is None:  # skipped
+            continue
         checks[key] = {"value": value, "target": f"{op} {limit}", "met": value <= limit if op == "<=" else value < limit}
     result["targets"] = checks
     result["smoke"] = bool(args.smoke)
@@ -372,10 +388,15 @@ def print_table(r: dict) -> None:
     t.add_row("compile, cold / warm with EQX_ON_ERROR=nan (s)",
               f"{r['compile_cold_s_EQX_ON_ERROR_nan']:.3g} / {r['compile_warm_s_EQX_ON_ERROR_nan']:.3g}", "")
     row("paper run wall after compile (s)", "paper_run_wall_s")
+    row("paper run solver steps", "paper_run_steps", "{:d}")
     row("paper real-time factor", "paper_realtime_factor")
     for b, v in r["sweep_runs_per_s"].items():
         t.add_row(f"sweep runs/s, batch {b} ({r['sweep_horizon_s']:g}-s horizon)", f"{v:.3g}", "")
     row(f"sweep of 1000 runs, wall ({r['sweep_horizon_s']:g}-s horizon) (s)", "sweep_1000_wall_s")
+    if r["sweep_1000_T20_wall_s"] is not None:
+        row(f"sweep of {r['sweep_n']} runs, wall (full {r['paper_duration_s']:g}-s horizon) (s)", "sweep_1000_T20_wall_s")
+        rates = r["details"]["sweep_1000_T20"]["rates"]
+        t.add_row("  its violation rates", ", ".join(f"{k} {v:.1%}" for k, v in rates.items()), "")
     full = r["details"]["sweep_full_horizon"]
     if full:
         t.add_row(f"sweep runs/s, batch {full['batch']}, 20-s horizon", f"{full['runs_per_s']:.3g}", "")
