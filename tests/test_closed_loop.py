@@ -86,6 +86,11 @@ def test_the_run_costs_what_the_physics_asks(paper_run):
     assert paper_run.num_steps < 10_000
 
 
+def test_a_completed_run_needs_no_diagnosis(paper_summary):
+    assert paper_summary["diagnosis"] is None
+    assert paper_summary["admissible_room"]["min_margin"] > 0
+
+
 def test_summary_reports_the_solver(paper_summary):
     solver = paper_summary["solver"]
     assert solver["name"] == "Tsit5" and solver["num_steps"] > 0
@@ -94,18 +99,24 @@ def test_summary_reports_the_solver(paper_summary):
 
 def test_law_as_printed_fails_on_the_paper_scenario():
     """The consistent reading of the printed law does not survive Section VI: the
-    attitude lag drives d_e onto Omega_H (docs/deviations.md). Without actuator limits
-    a thrust spike throws it there at t = 3.10 s; with the paper vehicle's limits it
-    lasts to about 7.4 s. The run ends early, keeps what it computed, and says why."""
+    attitude lag makes the position loop demand a thrust that turns over (u_3 <= 0, where
+    (57)-(59) are undefined) at t = 2.38 s, with or without the actuator limits
+    (docs/deviations.md). The run ends there, keeps what it computed, and says why."""
     from quadguard.scenario import replace
 
     unlimited = replace(qg.scenarios.paper(duration=6.0), lambda s: s.plant.F_max, float("inf"))
     unlimited = replace(unlimited, lambda s: s.plant.tau_max, np.full(3, np.inf))
-    for sc, window in ((unlimited, (2.5, 4.0)), (qg.scenarios.paper(duration=10.0), (6.0, 9.0))):
+    for sc in (unlimited, qg.scenarios.paper(duration=6.0)):
         r = qg.simulate(sc, CompositeBarrier.printed())
-        assert r.status in {"constraint_violated", "step_size_collapsed", "non_finite"}
-        assert window[0] < r.t[-1] < window[1], r.message
+        assert r.status == "thrust_reversed", r.message
+        assert 2.0 < r.t[-1] < 3.0, r.message
         assert r.t.size > 100 and np.all(np.isfinite(r.signals["p"]))
-        # what ends it is the upper performance bound
-        assert r.signals["margin_upper"][-1] < 0.01
-        assert f"t = {r.t[-1]:.4f} s" in r.message
+        assert r.signals["ctrl_u3"][-1] <= 0 < r.signals["ctrl_u3"][0]
+        assert f"t = {r.t[-1]:.4f} s" in r.message and "turned over" in r.message
+        # summary.json says what the signals show: where the thrust turned over, how stiff
+        # the stabilising function had grown, and that the constraints still left room
+        s = metrics.summary(r)
+        diag = s["diagnosis"]
+        assert diag is not None and diag["H_p_norm_max"] > 0 and np.isfinite(diag["H_p_norm_max"])
+        assert diag["t_H_p_norm_max"] <= r.t[-1]
+        assert s["admissible_room"]["first_infeasible_t"] is None

@@ -214,14 +214,15 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
         # the drawn parameters are the ones the run used
         assert rows["attacker.p_a0[0]"][i] == pytest.approx(float(result.scenario.attacker.p_a0[0]))
         assert rows["plant.J*"][i] * 0.109 == pytest.approx(float(result.scenario.plant.J[0, 0]))
-    # A run that stops early: the loop stiffens until the step size collapses, where
-    # rounding differences decide the last steps, so the state there (thrust, speed
-    # error, effort: all blowing up) is not reproducible; how and when it stopped, and
-    # the margins up to then, are.
+    # A run that stops early (20 m/s sideways: the demanded thrust turns over, and the
+    # composite barrier stops there, at the end of that solver step). Batched and
+    # sequential steps round differently, so the state at the stop (thrust, speed error,
+    # effort) is not reproducible to the digit; how and when it stopped, and the margins
+    # up to then, are.
     i = stopped[0]
     result = simulate(run_scenario(prep, i), prep.controller)
     summ = metrics.summary(result)
-    assert rows["status"][i] == result.status == "step_size_collapsed"
+    assert rows["status"][i] == result.status == "thrust_reversed"
     assert rows["duration_s"][i] == pytest.approx(summ["duration_s"], rel=1e-6)
     for key in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "min_d_a", "path_progress",
                 "final_tracking_error"):
@@ -239,14 +240,15 @@ def test_report_and_figures(reference):
         r = report["rates"][key]
         assert r["n"] == report["n_feasible"] and 0 <= r["wilson95"][0] <= r["rate"] <= r["wilson95"][1] <= 1
     assert set(report["distributions"]) >= {"min_safety_margin", "final_tracking_error", "effort_u"}
-    # the 20 m/s sideways starts stiffen the loop against the upper performance bound
-    # until the step size collapses: performance violations, attributed at the stop
+    # the 20 m/s sideways starts drive the loop against the upper performance bound until
+    # the demanded thrust turns over: performance violations, attributed at the stop
     rows = read_runs(out)
-    collapsed = [i for i, st in enumerate(rows["status"]) if st == "step_size_collapsed"]
-    assert collapsed and all(rows["stop_constraint"][i] == "upper" for i in collapsed)
-    assert all(rows["final_upper_margin"][i] < 1e-3 for i in collapsed)
-    assert report["rates"]["performance"]["count"] == len(collapsed) == report["rates"]["not_completed"]["count"]
-    assert report["solver_stop_closest_constraint_counts"] == {"upper": len(collapsed)}
+    stopped = [i for i, st in enumerate(rows["status"]) if st == "thrust_reversed"]
+    assert stopped and all(rows["stop_constraint"][i] == "upper" for i in stopped)
+    assert all(rows["final_upper_margin"][i] < 0.5 for i in stopped)
+    assert report["rates"]["performance"]["count"] == len(stopped) == report["rates"]["not_completed"]["count"]
+    assert report["solver_stop_closest_constraint_counts"] == {"upper": len(stopped)}
+    assert report["violated_constraint_counts"] == {"thrust_reversal": len(stopped)}
     assert report["rates"]["safety"]["count"] == 0
     # the attacker's height start sets its distance: it drives the safety margin
     assert report["most_influential_parameter"] == "attacker.p_a0[2]"

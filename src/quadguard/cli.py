@@ -95,6 +95,17 @@ def print_summary_table(summary: dict, console=None) -> None:
     if summary["status"] != "completed":
         console.print(f"[bold red]run ended early:[/] {summary['message']}")
         room = summary["admissible_room"]
+        diag = summary.get("diagnosis") or {}
+        if diag.get("first_thrust_reversal_t") is not None:
+            console.print(
+                f"the demanded thrust turned over (u_3 <= 0) at t = {diag['first_thrust_reversal_t']:.2f} s"
+                + (
+                    f"; before that the stabilising function's Jacobian peaked at |H_p| = {diag['H_p_norm_max']:.3g} 1/s "
+                    f"(t = {diag['t_H_p_norm_max']:.2f} s, |G_2| = {diag['G_2_norm_there']:.3g})"
+                    if diag.get("H_p_norm_max") is not None
+                    else ""
+                )
+            )
         if room["first_infeasible_t"] is not None:
             console.print(
                 f"[bold red]the scenario left no admissible position[/] from t = {room['first_infeasible_t']:.2f} s "

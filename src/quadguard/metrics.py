@@ -92,6 +92,42 @@ def admissible_room(result: SimulationResult) -> dict[str, Any]:
     }
 
 
+def diagnosis(result: SimulationResult) -> dict[str, Any] | None:
+    """For a run that ended early: what the signals say about why (``None`` otherwise).
+
+    * ``first_thrust_reversal_t``: the first saved time with ``u_3 <= 0``, where the
+      extraction (57)-(59) is undefined and the thrust direction turns over;
+    * ``first_thrust_saturation_t``: the first saved time the demanded thrust exceeds F_max;
+    * ``H_p_norm_max`` (1/s) and ``G_2_norm_there``: for the composite barrier, the largest
+      Jacobian of the stabilising function before the thrust turned over, and the barrier
+      gradient at that sample; a large H_p with a small G_2 marks a critical point of V_p
+      (docs/zoo.md);
+    * ``admissible_room_at_end``: the room the constraints left at the last saved time.
+    """
+    if result.status == "completed":
+        return None
+    S, t = result.signals, result.t
+
+    def first(mask):
+        idx = np.flatnonzero(mask)
+        return float(t[idx[0]]) if idx.size else None
+
+    out: dict[str, Any] = {
+        "first_thrust_reversal_t": first(S["ctrl_u3"] <= 0) if "ctrl_u3" in S else None,
+        "first_thrust_saturation_t": first(S["F"] > float(result.scenario.plant.F_max)),
+    }
+    if "ctrl_H_p_norm" in S and t.size:
+        # before the thrust turns over: the onset, not the divergence that follows it
+        before = t < (out["first_thrust_reversal_t"] if out["first_thrust_reversal_t"] is not None else np.inf)
+        before[0] = True
+        Hp = np.where(np.isfinite(S["ctrl_H_p_norm"]) & before, S["ctrl_H_p_norm"], -np.inf)
+        i = int(np.argmax(Hp))
+        out["H_p_norm_max"] = _f(Hp[i])
+        out["t_H_p_norm_max"] = float(t[i])
+        out["G_2_norm_there"] = _f(S["ctrl_G_2_norm"][i])
+    return out
+
+
 def _finite_all(signals: dict[str, np.ndarray]) -> bool:
     return all(np.all(np.isfinite(v)) for v in signals.values())
 
@@ -131,6 +167,7 @@ def summary(result: SimulationResult) -> dict[str, Any]:
         "peak_torque": _f(np.abs(S["tau"]).max()),
         "saturation": saturation(result),
         "admissible_room": admissible_room(result),
+        "diagnosis": diagnosis(result),
         "max_attitude_error_last_half": _f(att_err[half].max()),
         "max_attitude_error_last_half_per_axis": [_f(x) for x in att_err[half].max(axis=0)],
         "path_progress": _f(S["s"][-1]),
@@ -173,4 +210,12 @@ def control_effort(result: SimulationResult) -> dict[str, float]:
     }
 
 
-__all__ = ["MARGIN_TEXT", "admissible_room", "control_effort", "saturation", "summary", "violation_intervals"]
+__all__ = [
+    "MARGIN_TEXT",
+    "admissible_room",
+    "control_effort",
+    "diagnosis",
+    "saturation",
+    "summary",
+    "violation_intervals",
+]

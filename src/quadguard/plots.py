@@ -130,8 +130,10 @@ _SHORT_CONSTRAINT = {
     "lower": "lower bound",
     "bound": r"$\Omega_\mathrm{H} \leq 2\varepsilon$",
     "non_finite": "non-finite state",
+    "thrust_reversal": "thrust turned over",
 }
 _SHORT_STATUS = {
+    "thrust_reversed": "thrust turned over",
     "step_size_collapsed": "step size collapsed",
     "max_steps_reached": "step budget used",
     "non_finite": "non-finite state",
@@ -359,7 +361,7 @@ def stop_reason(result: SimulationResult, detail: bool = True) -> str:
     if result.violation is not None:
         name = result.violation.constraint
         reason = _SHORT_CONSTRAINT.get(name, name)
-        if name != "non_finite":
+        if name not in ("non_finite", "thrust_reversal"):
             reason += " violated"
     else:
         reason = _SHORT_STATUS.get(result.status, result.status.replace("_", " "))

@@ -109,7 +109,7 @@ class RawSolution(eqx.Module):
     t_final: Scalar
     y_final: ClosedLoopState
     result: Array  # diffrax RESULTS code
-    event_mask: tuple  # one bool per margin in MARGIN_NAMES (+ non-finite)
+    event_mask: tuple  # one bool per margin in MARGIN_NAMES, then thrust reversal, then non-finite
     num_steps: Array
     num_accepted_steps: Array
     num_rejected_steps: Array
@@ -127,11 +127,20 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
 
         return cond
 
+    def thrust_reversed(t, y, args, **kwargs):
+        # u_3 > 0 is the domain of the attitude extraction (57)-(59); a boolean event (at
+        # the end of the step where it turns over: u_3 can swing through 0 in microseconds)
+        return controller(t, y.plant, y.p_a, y.controller, scenario.knowledge).u[2] <= 0.0
+
     def nonfinite(t, y, args, **kwargs):
         leaves = jax.tree_util.tree_leaves(y)
         return ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
-    conds = tuple(make_cond(name) for name in MARGIN_NAMES) if controller.terminates_on_violation else ()
+    conds = (
+        tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,)
+        if controller.terminates_on_violation
+        else ()
+    )
     event = diffrax.Event(
         cond_fn=conds + (nonfinite,),
         root_finder=optx.Newton(rtol=1e-10, atol=1e-10),
@@ -154,14 +163,17 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     )
     n = ts.shape[0]
     ys = jax.tree_util.tree_map(lambda x: x[:n], sol.ys)
-    y_final = jax.tree_util.tree_map(lambda x: x[n], sol.ys)
+    # the end of the run is the last finite save: t1's slot, or, for a run an event ended,
+    # the slot after the last saved time (where diffrax writes the event time)
+    last = jnp.max(jnp.where(jnp.isfinite(sol.ts), jnp.arange(n + 1), -1))
+    y_final = jax.tree_util.tree_map(lambda x: x[last], sol.ys)
     mask = tuple(sol.event_mask) if sol.event_mask is not None else ()
     if not controller.terminates_on_violation:
-        mask = (jnp.array(False),) * len(MARGIN_NAMES) + mask
+        mask = (jnp.array(False),) * (len(MARGIN_NAMES) + 1) + mask
     return RawSolution(
         ts=sol.ts[:n],
         ys=ys,
-        t_final=sol.ts[n],
+        t_final=sol.ts[last],
         y_final=y_final,
         result=sol.result._value,
         event_mask=mask,
@@ -237,7 +249,9 @@ class SimulationResult:
     Attributes:
         t: saved times, s (up to the end of the run; the last one is the end time).
         signals: name -> array with leading axis ``len(t)`` (see :func:`outputs`).
-        status: ``completed``, ``constraint_violated``, ``non_finite``,
+        status: ``completed``, ``constraint_violated``, ``thrust_reversed`` (the demanded
+            thrust turned over, u_3 <= 0, where (57)-(59) are undefined; a controller
+            that stops at violations stops there), ``non_finite``,
             ``step_size_collapsed``, ``max_steps_reached`` or ``solver_failed``.
         violation: which constraint ended the run and when, if one did.
     """
@@ -263,6 +277,13 @@ class SimulationResult:
     def message(self) -> str:
         if self.status == "completed":
             return f"completed {self.t[-1]:.3f} s"
+        if self.status == "thrust_reversed":
+            closest = min(MARGIN_NAMES, key=lambda k: float(self.signals[f"margin_{k}"][-1]))
+            return (
+                f"stopped at t = {self.violation.t:.4f} s: the demanded thrust turned over (u_3 <= 0), "
+                "where the attitude extraction (57)-(59) is undefined (closest constraint: "
+                f"{MARGIN_TEXT[closest]}, margin {float(self.signals[f'margin_{closest}'][-1]):.3g})"
+            )
         if self.violation is not None:
             return f"{self.violation.description} violated at t = {self.violation.t:.4f} s"
         if self.status == "step_size_collapsed":
@@ -286,12 +307,14 @@ def classify(raw: RawSolution, scenario: Scenario) -> tuple[str, Violation | Non
     code = int(raw.result)
     t_final = float(raw.t_final)
     mask = [bool(m) for m in raw.event_mask]
-    names = list(MARGIN_NAMES) + ["non_finite"]
+    names = list(MARGIN_NAMES) + ["thrust_reversal", "non_finite"]
     kind = _RESULT_NAMES.get(code, "solver_failed")
     if kind == "event":
         hit = names[mask.index(True)] if any(mask) else "non_finite"
         if hit == "non_finite":
             return "non_finite", Violation("non_finite", t_final, "a state became non-finite")
+        if hit == "thrust_reversal":
+            return "thrust_reversed", Violation("thrust_reversal", t_final, "thrust direction u_3 > 0 of (57)-(59)")
         return "constraint_violated", Violation(hit, t_final, MARGIN_TEXT[hit])
     return kind, None
 

@@ -14,7 +14,7 @@ Classification of a run (one row of ``runs.parquet``):
 * **performance violation** - the same for the performance constraints (eqs 10-11)
   and the barrier domain ``Omega_H > 2 eps``.
 * **not completed** - any ending other than ``completed`` (a violation,
-  ``step_size_collapsed``, ``non_finite``, ``max_steps_reached``, ``solver_failed``).
+  ``step_size_collapsed``, ``thrust_reversed``, ``non_finite``, ``max_steps_reached``, ``solver_failed``).
 
 Rates come with 95% Wilson score intervals (:func:`wilson_interval`), which stay
 inside [0, 1] and behave at 0 and n successes, unlike the normal approximation.
@@ -127,7 +127,13 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
     status, counts = np.unique(np.asarray(rows["status"], dtype=object).astype(str), return_counts=True)
     constraint = np.asarray(rows["violated_constraint"], dtype=object)
     stop = np.asarray(rows["stop_constraint"], dtype=object)
-    solver_stop = (np.asarray(rows["status"], dtype=object) != "completed") & masks["feasible"] & (constraint == None)  # noqa: E711
+    # stops that no constraint event ended (solver stops, and the thrust turning over),
+    # attributed to the constraint whose margin was smallest there
+    solver_stop = (
+        (np.asarray(rows["status"], dtype=object) != "completed")
+        & masks["feasible"]
+        & ((constraint == None) | (constraint == "thrust_reversal"))  # noqa: E711
+    )
     margin = np.asarray(rows["min_safety_margin"], dtype=float)
     influence = {}
     for col in parameter_columns:
@@ -144,7 +150,9 @@ def aggregate(rows: dict[str, np.ndarray], parameter_columns: list[str], config:
         "rates": rates,
         "status_counts": {str(s): int(c) for s, c in zip(status, counts)},
         "violated_constraint_counts": {
-            k: int(np.sum(constraint == k)) for k in list(MARGIN_NAMES) + ["non_finite"] if np.any(constraint == k)
+            k: int(np.sum(constraint == k))
+            for k in list(MARGIN_NAMES) + ["thrust_reversal", "non_finite"]
+            if np.any(constraint == k)
         },
         "solver_stop_closest_constraint_counts": {
             k: int(np.sum(solver_stop & (stop == k))) for k in MARGIN_NAMES if np.any(solver_stop & (stop == k))
@@ -199,10 +207,11 @@ def markdown(report: dict[str, Any], figures: list[str]) -> str:
         "Endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["status_counts"].items())) + ".",
         "",
         "A run counts as a violation of a constraint when it ended on it (an event), when its min margin "
-        "is negative, or when the solver stopped it early (step-size collapse, non-finite state, step "
-        "budget) with that constraint's margin the smallest at the stop"
+        "is negative, or when it stopped early without a constraint event (step-size collapse, non-finite "
+        "state, step budget, the demanded thrust turning over) with that constraint's margin the smallest "
+        "at the stop"
         + (
-            " (solver stops by closest constraint: "
+            " (such stops by closest constraint: "
             + ", ".join(f"{k} {v}" for k, v in report["solver_stop_closest_constraint_counts"].items())
             + ")."
             if report["solver_stop_closest_constraint_counts"]
