@@ -856,9 +856,16 @@ def plot_thrust(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
     F = _signal(result, "F")
     plant = result.scenario.plant
     mg = float(plant.m) * float(plant.g)
-    ax.plot(t, F, color=COLOURS["vehicle"], label=r"$F$")
-    ax.axhline(mg, color=COLOURS["desired"], ls="--", lw=0.9, label=rf"$mg$ = {mg:.2f} N (hover)")
+    ax.plot(t, F, color=COLOURS["vehicle"], label=r"$F$ (demanded)")
     series = [(t, F, COLOURS["vehicle"], r"$F$", "N"), (t, np.full_like(t, mg), COLOURS["desired"], r"$mg$", "N")]
+    if "F_delivered" in result.signals and np.any(_signal(result, "F_delivered") != F):
+        F_del = _signal(result, "F_delivered")
+        ax.plot(t, F_del, color=COLOURS["attacker"], lw=0.9, ls="-.", label=r"$F$ delivered")
+        series.append((t, F_del, COLOURS["attacker"], r"$F$ delivered", "N"))
+    ax.axhline(mg, color=COLOURS["desired"], ls="--", lw=0.9, label=rf"$mg$ = {mg:.2f} N (hover)")
+    F_max = float(plant.F_max)
+    if np.isfinite(F_max) and F.max() > 0.8 * F_max:  # the limit is in view
+        ax.axhline(F_max, color="0.35", ls=":", lw=0.9, label=rf"$F_\mathrm{{max}}$ = {F_max:.3g} N")
     _finish_time_axes(ax, result, series, r"thrust $F$ (N)")
     return fig if fig is not None else ax
 
@@ -876,12 +883,18 @@ def plot_torques(result: SimulationResult) -> Figure:
     """
     t = _times(result)
     tau = _signal(result, "tau")
+    tau_del = _signal(result, "tau_delivered") if "tau_delivered" in result.signals else tau
+    tau_max = np.broadcast_to(np.asarray(result.scenario.plant.tau_max, dtype=float), (3,))
     fig = _new_figure(SINGLE_COLUMN, 3.9)
     axes = fig.subplots(3, 1, sharex=True)
     for k, (ax, a) in enumerate(zip(axes, _ANGLES)):
         sym = rf"$\tau_{{{a}}}$"
         ax.plot(t, tau[:, k], color=COLOURS["vehicle"], lw=0.9, label=sym)
         ax.axhline(0.0, color="0.3", lw=0.5, zorder=1)
+        if np.any(tau_del[:, k] != tau[:, k]):  # saturated: what the rotors gave, and the limit
+            ax.plot(t, tau_del[:, k], color=COLOURS["attacker"], lw=0.8, ls="-.", label="delivered")
+            for sign in (1.0, -1.0):
+                ax.axhline(sign * tau_max[k], color="0.35", ls=":", lw=0.8)
         _finish_time_axes(ax, result, [(t, tau[:, k], COLOURS["vehicle"], sym, "N m")], sym + " (N m)",
                           xlabel=(k == 2), legend=False, stop_label=(k == 0))
         if ax.get_legend_handles_labels()[0][1:]:  # off-scale notes or violations: show them
