@@ -18,7 +18,13 @@ selectable for comparison. See docs/numerics.md for the measurements.
 Constraint violations are diffrax events on the signed margins
 (:func:`quadguard.barrier.margins`), located by Newton's method on the dense
 interpolant. For a controller whose law is undefined past a violation
-(``terminates_on_violation``) the solve ends there and keeps everything up to it.
+(``terminates_on_violation``) the solve ends there and keeps everything up to it; it also
+ends where the controller's demanded thrust turns over (``u_3 <= 0``), outside the domain
+of the attitude extraction (57)-(59) (a boolean event, at the end of that step), instead
+of grinding through the step budget as the loop diverges.
+
+The plant receives what its actuators deliver (``Plant.actuate``: the thrust and torque
+limits), which the controllers do not know.
 """
 
 from __future__ import annotations
