@@ -212,7 +212,7 @@ class CBFQP(AbstractController):
     thrust_to_weight: float = eqx.field(static=True, default=2.5)
     min_thrust_ratio: float = eqx.field(static=True, default=0.1)
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
-    attitude: AttitudeLoop = AttitudeLoop()
+    attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)  # M_1's default loop (D2, D3, D5)
 
     name: ClassVar[str] = "cbf_qp"
     terminates_on_violation: ClassVar[bool] = False

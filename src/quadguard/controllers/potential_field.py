@@ -35,8 +35,8 @@ The demanded acceleration becomes a thrust vector in the paper's z-down frame
     u = m (g e_z - a_des)
 
 which feeds the same thrust/attitude extraction (57)-(59) and the same adaptive
-attitude loop (40)-(43) as M_1 (:mod:`quadguard.attitude`, default ``AttitudeLoop()``
-with the scenario's attitude gains). The law stays defined past a constraint
+attitude loop (40)-(43) as M_1 (:mod:`quadguard.attitude`, by default M_1's default
+loop: D2, D3 and D5's integral action, with the scenario's attitude gains). The law stays defined past a constraint
 violation, so the simulation runs to the end (``terminates_on_violation = False``).
 """
 
@@ -100,7 +100,7 @@ class PotentialField(AbstractController):
     kappa_2: float = eqx.field(static=True, default=1.0)
     kappa_obs: float = eqx.field(static=True, default=0.01)
     d_0: float = eqx.field(static=True, default=5.0)
-    attitude: AttitudeLoop = AttitudeLoop()
+    attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     name: ClassVar[str] = "potential_field"
     terminates_on_violation: ClassVar[bool] = False
@@ -118,7 +118,7 @@ class PotentialField(AbstractController):
     def variant(self) -> str:
         paper = (0.4, 1.0, 0.01, 5.0)
         mine = (self.kappa_1, self.kappa_2, self.kappa_obs, self.d_0)
-        return "default" if mine == paper and self.attitude == AttitudeLoop() else "custom"
+        return "default" if mine == paper and self.attitude == AttitudeLoop(integral_damping=0.5) else "custom"
 
     def desired_acceleration(
         self, knowledge: Knowledge, s: Scalar, sdot: Scalar, p: Vec3, v: Vec3, p_a: Vec3
