@@ -5,8 +5,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import equinox as eqx
+import jax
 import numpy as np
 
+from quadguard.barrier import admissible_margin
 from quadguard.simulate import MARGIN_NAMES, MARGIN_TEXT, SimulationResult
 
 
@@ -65,24 +68,23 @@ def saturation(result: SimulationResult) -> dict[str, Any]:
     return out
 
 
+@eqx.filter_jit
+def _room_along(mission, s, p_a, r_max: float):
+    """:func:`quadguard.barrier.admissible_margin` at each ``(s, p_a)`` sample (one
+    compilation per mission structure and r_max, reused across runs)."""
+    return jax.vmap(lambda s_, pa_: admissible_margin(mission, s_, pa_, r_max=r_max))(s, p_a)
+
+
 def admissible_room(result: SimulationResult) -> dict[str, Any]:
     """The room the constraints leave along the run, whatever the vehicle does
     (:func:`quadguard.barrier.admissible_margin` at each saved ``(s, p_a)``): its minimum,
     when, and the first time it was negative (no admissible position: the scenario asks
     the impossible there, for any controller)."""
-    import jax
     import jax.numpy as jnp
 
-    from quadguard.barrier import admissible_margin
-
     S, t = result.signals, result.t
-    mission = result.scenario.mission
     r_max = float(min(50.0, np.nanmax(S["Omega_H"]) + 1.0))
-    room = np.asarray(
-        jax.jit(jax.vmap(lambda s, pa: admissible_margin(mission, s, pa, r_max=r_max)))(
-            jnp.asarray(S["s"]), jnp.asarray(S["p_a"])
-        )
-    )
+    room = np.asarray(_room_along(result.scenario.mission, jnp.asarray(S["s"]), jnp.asarray(S["p_a"]), r_max))
     i = int(np.nanargmin(room))
     negative = np.flatnonzero(room < 0)
     return {

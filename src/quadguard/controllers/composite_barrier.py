@@ -290,16 +290,11 @@ class CompositeBarrier(AbstractController):
 
         # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat' (+ the observer's
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly.
-        if observing:
-            _, dalpha_estimates = jax.jvp(
-                lambda dh_, vo_: alpha_fn(s, p, p_a, W_hat, dh_, vo_)[0],
-                (delta_hat, v_obs),
-                (delta_dot, obs_dot.v_a_hat),
-            )
-        else:
-            _, dalpha_estimates = jax.jvp(
-                lambda W_, dh_: alpha_fn(s, p, p_a, W_, dh_, None)[0], (W_hat, delta_hat), (W_dot, delta_dot)
-            )
+        _, dalpha_estimates = jax.jvp(
+            lambda W_, dh_, vo_: alpha_fn(s, p, p_a, W_, dh_, vo_)[0],
+            (W_hat, delta_hat, v_obs),
+            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None),
+        )
 
         # Control law (24)
         u_bar = (
