@@ -15,8 +15,8 @@ import dataclasses
 import numpy as np
 
 import quadguard as qg
-from quadguard.attitude import AttitudeLoop
-from quadguard.controllers import CompositeBarrier
+from quadguard.control.attitude import AttitudeLoop
+from quadguard.control import CompositeBarrier
 from quadguard.simulate import simulate
 
 PAPER = qg.scenarios.paper()

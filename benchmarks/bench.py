@@ -130,7 +130,7 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
     import jax
 
     from quadguard import scenarios
-    from quadguard.controllers import CompositeBarrier
+    from quadguard.control import CompositeBarrier
     from quadguard.simulate import closed_loop_vector_field, initial_state, solve
 
     sc, ctrl = scenarios.paper(duration=duration), CompositeBarrier()
@@ -188,9 +188,9 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0) -> dict:
     """Throughput of the batched sweep program (excluding compilation)."""
     import jax
 
-    from quadguard.sweep import SweepConfig, prepare
-    from quadguard.sweep_batch import make_batch_fn
-    from quadguard.sweep_params import sample
+    from quadguard.study.sweep.runner import SweepConfig, prepare
+    from quadguard.study.sweep.batch import make_batch_fn
+    from quadguard.study.sweep.params import sample
 
     prep = prepare(SweepConfig(scenario_ref="paper", n=max(batches), seed=seed, vary=VARY, duration=horizon))
     out = {}

@@ -11,7 +11,7 @@ import pytest
 
 import quadguard  # noqa: F401  (x64)
 from quadguard import scenarios
-from quadguard.controllers import CompositeBarrier
+from quadguard.control import CompositeBarrier
 from quadguard.simulate import MARGIN_NAMES, simulate
 
 

@@ -7,10 +7,10 @@ import pytest
 
 import quadguard as qg
 from quadguard import metrics
-from quadguard.controllers import CompositeBarrier
-from quadguard.dynamics import PlantState, plant_vector_field
-from quadguard.scenario import replace
-from quadguard.scenarios import paper_actuator_limits
+from quadguard.control import CompositeBarrier
+from quadguard.model.rigid_body import PlantState, plant_vector_field
+from quadguard.scenario.spec import replace
+from quadguard.scenario.builtin import paper_actuator_limits
 
 SC = qg.scenarios.paper()
 PLANT = SC.plant

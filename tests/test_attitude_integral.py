@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from quadguard import scenarios
-from quadguard.attitude import AttitudeLoop, AttitudeState
-from quadguard.dynamics import angular_acceleration, euler_rate_matrix
+from quadguard.control.attitude import AttitudeLoop, AttitudeState
+from quadguard.model.rigid_body import angular_acceleration, euler_rate_matrix
 
 SC = scenarios.paper()
 GAINS = SC.design.attitude

@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadguard import barrier, scenarios
+from quadguard import scenarios
+
+from quadguard.control import barrier
 
 mission = scenarios.paper_mission()
 EPS = float(mission.eps)
@@ -126,7 +128,7 @@ def test_gradients_are_jittable_and_vmappable():
 def test_admissible_margin_with_a_far_attacker_is_half_the_tube():
     """Far from the attacker the best position sits mid-way between eps and Omega_H:
     the room is (Omega_H - eps) / 2."""
-    from quadguard.barrier import admissible_margin
+    from quadguard.control.barrier import admissible_margin
 
     mission = scenarios.paper().mission
     s = jnp.asarray(4.0)
@@ -139,8 +141,8 @@ def test_admissible_margin_with_a_far_attacker_is_half_the_tube():
 def test_admissible_margin_is_negative_when_the_constraints_exclude_each_other():
     """An attacker sitting on a fixed path whose tube (1 m) lies inside its safety ball
     (5 m): no position keeps both, and the room is -2 m (at d_e = d_a = 3 m)."""
-    from quadguard.barrier import admissible_margin
-    from quadguard.scenario import Mission
+    from quadguard.control.barrier import admissible_margin
+    from quadguard.scenario.spec import Mission
 
     mission = Mission(
         p_d=lambda s, d_a: jnp.zeros(3),

@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 
 import quadguard  # noqa: F401  (x64)
 from quadguard import scenarios
-from quadguard.controllers import CBFQP, CONTROLLERS
-from quadguard.controllers.cbf_qp import CBFQPState, project_box_halfspace
-from quadguard.dynamics import PlantState
+from quadguard.control import CBFQP, CONTROLLERS
+from quadguard.control.cbf_qp import CBFQPState, project_box_halfspace
+from quadguard.model.rigid_body import PlantState
 from quadguard.errors import QuadguardError
 from quadguard.simulate import simulate, solve
 

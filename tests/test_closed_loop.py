@@ -7,7 +7,7 @@ import pytest
 
 import quadguard as qg
 from quadguard import metrics
-from quadguard.controllers import CompositeBarrier
+from quadguard.control import CompositeBarrier
 
 pytestmark = pytest.mark.slow
 
@@ -102,7 +102,7 @@ def test_law_as_printed_fails_on_the_paper_scenario():
     attitude lag makes the position loop demand a thrust that turns over (u_3 <= 0, where
     (57)-(59) are undefined) at t = 2.38 s, with or without the actuator limits
     (docs/deviations.md). The run ends there, keeps what it computed, and says why."""
-    from quadguard.scenario import replace
+    from quadguard.scenario.spec import replace
 
     unlimited = replace(qg.scenarios.paper(duration=6.0), lambda s: s.plant.F_max, float("inf"))
     unlimited = replace(unlimited, lambda s: s.plant.tau_max, np.full(3, np.inf))

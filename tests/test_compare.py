@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 import quadguard  # noqa: F401  (x64)
-from quadguard import cli, compare, scenarios
-from quadguard.compare import ControllerSpec, parse_controllers
+from quadguard import cli, scenarios
+from quadguard.study import compare
+from quadguard.study.compare import ControllerSpec, parse_controllers
 from quadguard.errors import QuadguardError
-from quadguard.scenario import SolverSettings
+from quadguard.scenario.spec import SolverSettings
 
 DURATION = 1.0
 

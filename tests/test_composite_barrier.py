@@ -22,11 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadguard import barrier, scenarios
-from quadguard.attitude import robust_gain
-from quadguard.controllers import CompositeBarrier, CompositeBarrierState
-from quadguard.controllers.observer import ObserverState
-from quadguard.dynamics import E_Z, PlantState
+from quadguard import scenarios
+
+from quadguard.control import barrier
+from quadguard.control.attitude import robust_gain
+from quadguard.control import CompositeBarrier, CompositeBarrierState
+from quadguard.control.observer import ObserverState
+from quadguard.model.rigid_body import E_Z, PlantState
 
 SC = scenarios.paper()
 KN = SC.knowledge

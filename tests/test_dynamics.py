@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadguard import dynamics as dyn
-from quadguard.attitude import extract_attitude, thrust_direction
+from quadguard.model import rigid_body as dyn
+from quadguard.control.attitude import extract_attitude, thrust_direction
 
 rng = np.random.default_rng(0)
 

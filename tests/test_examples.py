@@ -16,9 +16,9 @@ import pytest
 
 import quadguard  # noqa: F401
 from quadguard import cli
-from quadguard.controllers import CompositeBarrier
-from quadguard.scenario import feasibility
-from quadguard.scenario_file import dump_scenario, load_scenario
+from quadguard.control import CompositeBarrier
+from quadguard.scenario.spec import feasibility
+from quadguard.scenario.file import dump_scenario, load_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 FILES = sorted(EXAMPLES.glob("*.toml"))

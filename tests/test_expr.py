@@ -1,4 +1,4 @@
-"""The expression compiler of scenario files (quadguard.expr): what it accepts
+"""The expression compiler of scenario files (quadguard.scenario.expr): what it accepts
 agrees with plain NumPy, what it rejects ends in an ExpressionError (never another
 exception), and nothing from the text is executed."""
 
@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 import quadguard  # noqa: F401  (float64)
 from quadguard.errors import ScenarioError
-from quadguard.expr import (
+from quadguard.scenario.expr import (
     MAX_LENGTH,
     MAX_NESTING,
     Expression,

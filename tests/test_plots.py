@@ -1,4 +1,4 @@
-"""Figures (quadguard.plots): every PNG of a run is written and valid, early stops
+"""Figures (quadguard.plots.figures): every PNG of a run is written and valid, early stops
 and violations are marked, exploding signals get a clipped view, and no global
 matplotlib state changes."""
 
@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from quadguard import CompositeBarrier, QuadguardError, plots, scenarios
+from quadguard import CompositeBarrier, QuadguardError, scenarios
+
+from quadguard.plots import figures as plots
 from quadguard.simulate import Violation, simulate
 
 

@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 
 import quadguard  # noqa: F401  (x64)
 from quadguard import metrics, scenarios
-from quadguard.controllers import CONTROLLERS, PotentialField
-from quadguard.controllers.potential_field import repulsion
-from quadguard.dynamics import E_Z, PlantState
+from quadguard.control import CONTROLLERS, PotentialField
+from quadguard.control.potential_field import repulsion
+from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.errors import QuadguardError
 from quadguard.simulate import simulate
 

@@ -1,4 +1,4 @@
-"""Scenario files (quadguard.scenario_file): the paper scenario round-trips through
+"""Scenario files (quadguard.scenario.file): the paper scenario round-trips through
 its file form exactly, and every malformed, out-of-range, infeasible or hostile file
 ends with exit code 2 and one clear line, with nothing from it executed."""
 
@@ -17,8 +17,8 @@ import pytest
 import quadguard  # noqa: F401
 from quadguard import cli, scenarios
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
-from quadguard.expr import compile_expression, compile_vector, with_params
-from quadguard.scenario_file import (
+from quadguard.scenario.expr import compile_expression, compile_vector, with_params
+from quadguard.scenario.file import (
     ScenarioWarning,
     build_scenario,
     dump_scenario,

@@ -26,7 +26,7 @@ import quadguard  # noqa: F401  (x64)
 from quadguard import metrics, scenarios
 from quadguard.errors import QuadguardError
 from quadguard.simulate import simulate
-from quadguard.sweep import (
+from quadguard.study.sweep.runner import (
     SweepConfig,
     SweepError,
     chunk_size_for,
@@ -36,15 +36,15 @@ from quadguard.sweep import (
     run_scenario,
     run_sweep,
 )
-from quadguard.sweep_params import (
+from quadguard.study.sweep.params import (
     SweepSpecError,
     check_unique,
     parse_distribution,
     parse_vary,
     sample,
 )
-from quadguard.sweep_report import spearman, wilson_interval
-from quadguard.sweep_store import SweepStoreError
+from quadguard.study.sweep.report import spearman, wilson_interval
+from quadguard.study.sweep.store import SweepStoreError
 
 VARY = (
     "attacker.p_a0[0]=uniform(0, 2)",
@@ -329,6 +329,49 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(reference, cache_dir, 
 
 
 @pytest.mark.slow
+def test_second_sweep_on_the_same_folder_is_refused_and_the_first_finishes(reference, cache_dir, tmp_path):
+    """Two real processes, one folder: the second is refused in one line (exit 2) while
+    the first holds the lock, and the first's result is the uninterrupted one."""
+    ref_out, _ = reference
+    out = tmp_path / "shared"
+    env = {**os.environ, "QUADGUARD_CACHE_DIR": str(cache_dir), "MPLBACKEND": "Agg"}
+    args = [*CLI_ARGS, "--out", str(out), "--no-figures", "--quiet"]
+    first = _cli(args, env)
+    deadline = time.monotonic() + 600
+    while not (out / "manifest.json").exists():
+        assert first.poll() is None, first.communicate()[0]
+        assert time.monotonic() < deadline, "the first sweep never opened its folder"
+        time.sleep(0.01)
+    second = _cli(args, env)
+    log2 = second.communicate(timeout=300)[0]
+    assert first.poll() is None, "the first sweep ended before the second was refused; the test proves nothing"
+    assert second.returncode == 2, log2
+    lines = [ln for ln in log2.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "in use by another quadguard sweep" in lines[0], log2
+    log1 = first.communicate(timeout=600)[0]
+    assert first.returncode == 0, log1
+    assert read_runs(out) == read_runs(ref_out)
+
+
+def test_a_lock_dies_with_its_holder(tmp_path):
+    """A live holder refuses a second opener; SIGKILL the holder and the folder opens."""
+    from quadguard.study.sweep.store import Store
+
+    folder = tmp_path / "locked"
+    code = f"from quadguard.study.sweep.store import Store; lock = Store.lock({str(folder)!r}); print('held', flush=True); import time; time.sleep(600)"
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(SweepStoreError, match="in use by another quadguard sweep"):
+            Store.lock(folder)
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    assert (folder / Store.LOCK_NAME).exists()  # the stale file is left behind ...
+    Store.lock(folder).release()  # ... and does not block
+
+
+@pytest.mark.slow
 def test_dask_local_cluster_matches_in_process(reference, cache_dir, tmp_path, monkeypatch):
     distributed = pytest.importorskip("dask.distributed")
     ref_out, _ = reference
@@ -362,7 +405,7 @@ def test_cli_reports_bad_input_on_one_line(tmp_path, capsys):
 
 def test_scenario_file_sweep_table_adds_specs(tmp_path):
     from quadguard.cli import build_parser
-    from quadguard.sweep import config_from_args
+    from quadguard.study.sweep.runner import config_from_args
 
     text = (Path(__file__).parents[1] / "examples" / "paper.toml").read_text()
     path = tmp_path / "paper-sweep.toml"

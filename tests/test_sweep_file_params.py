@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadguard import scenarios
-from quadguard.sweep_params import SweepSpecError, apply_all, parse_vary, sample
+from quadguard.study.sweep.params import SweepSpecError, apply_all, parse_vary, sample
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

@@ -23,8 +23,8 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from quadguard import scenarios  # noqa: E402
-from quadguard.controllers import CompositeBarrier  # noqa: E402
+from quadguard import scenario  # noqa: E402
+from quadguard.control import CompositeBarrier  # noqa: E402
 from quadguard.errors import InfeasibleScenarioError, QuadguardError, ScenarioError  # noqa: E402
 from quadguard.scenario import (  # noqa: E402
     Scenario,
@@ -32,6 +32,9 @@ from quadguard.scenario import (  # noqa: E402
     feasibility,
 )
 from quadguard.simulate import SimulationResult, simulate, solve  # noqa: E402
+
+#: quadguard 0.1's name for :mod:`quadguard.scenario` (``load``, ``paper``, the built-ins)
+scenarios = scenario
 
 __all__ = [
     "CompositeBarrier",
@@ -42,6 +45,7 @@ __all__ = [
     "SimulationResult",
     "check_feasible",
     "feasibility",
+    "scenario",
     "scenarios",
     "simulate",
     "solve",

@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from quadguard.barrier import admissible_margin
+from quadguard.control.barrier import admissible_margin
 from quadguard.simulate import MARGIN_NAMES, MARGIN_TEXT, SimulationResult
 
 
@@ -70,14 +70,14 @@ def saturation(result: SimulationResult) -> dict[str, Any]:
 
 @eqx.filter_jit
 def _room_along(mission, s, p_a, r_max: float):
-    """:func:`quadguard.barrier.admissible_margin` at each ``(s, p_a)`` sample (one
+    """:func:`quadguard.control.barrier.admissible_margin` at each ``(s, p_a)`` sample (one
     compilation per mission structure and r_max, reused across runs)."""
     return jax.vmap(lambda s_, pa_: admissible_margin(mission, s_, pa_, r_max=r_max))(s, p_a)
 
 
 def admissible_room(result: SimulationResult) -> dict[str, Any]:
     """The room the constraints leave along the run, whatever the vehicle does
-    (:func:`quadguard.barrier.admissible_margin` at each saved ``(s, p_a)``): its minimum,
+    (:func:`quadguard.control.barrier.admissible_margin` at each saved ``(s, p_a)``): its minimum,
     when, and the first time it was negative (no admissible position: the scenario asks
     the impossible there, for any controller)."""
     import jax.numpy as jnp

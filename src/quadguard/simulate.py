@@ -16,7 +16,7 @@ right-hand side that already holds second derivatives of V_p). ``Kvaerno5`` is
 selectable for comparison. See docs/numerics.md for the measurements.
 
 Constraint violations are diffrax events on the signed margins
-(:func:`quadguard.barrier.margins`), located by Newton's method on the dense
+(:func:`quadguard.control.barrier.margins`), located by Newton's method on the dense
 interpolant. For a controller whose law is undefined past a violation
 (``terminates_on_violation``) the solve ends there and keeps everything up to it; it also
 ends where the controller's demanded thrust turns over (``u_3 <= 0``), outside the domain
@@ -30,7 +30,9 @@ limits), which the controllers do not know.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+from pathlib import Path
 import diffrax
 import equinox as eqx
 import jax
@@ -39,10 +41,10 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, PyTree
 
-from quadguard.barrier import geometry, margins
-from quadguard.controllers.base import AbstractController
-from quadguard.dynamics import PlantState, plant_vector_field
-from quadguard.scenario import Scenario, check_feasible
+from quadguard.control.barrier import geometry, margins
+from quadguard.control.base import AbstractController
+from quadguard.model.rigid_body import PlantState, plant_vector_field
+from quadguard.scenario.spec import Scenario, check_feasible
 
 Scalar = Float[Array, ""]
 
@@ -385,7 +387,7 @@ def simulate(
     """Run one closed loop.
 
     Checks feasibility at t = 0 first (raising
-    :class:`~quadguard.scenario.InfeasibleScenarioError` with the numbers), then
+    :class:`~quadguard.scenario.spec.InfeasibleScenarioError` with the numbers), then
     compiles (timed separately), integrates and evaluates every output signal.
     """
     if check:
@@ -398,3 +400,12 @@ def simulate(
     jax.block_until_ready(raw)
     wall = time.perf_counter() - t0
     return to_result(raw, scenario, controller, wall_time_s=wall, compile_time_s=compile_time)
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, so a second run in a fresh process skips
+    most of the compile. Location: ``$QUADGUARD_CACHE_DIR`` or ``~/.cache/quadguard/jax``."""
+    cache = os.environ.get("QUADGUARD_CACHE_DIR") or str(Path.home() / ".cache" / "quadguard" / "jax")
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

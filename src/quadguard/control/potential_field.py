@@ -35,7 +35,7 @@ The demanded acceleration becomes a thrust vector in the paper's z-down frame
     u = m (g e_z - a_des)
 
 which feeds the same thrust/attitude extraction (57)-(59) and the same adaptive
-attitude loop (40)-(43) as M_1 (:mod:`quadguard.attitude`, by default M_1's default
+attitude loop (40)-(43) as M_1 (:mod:`quadguard.control.attitude`, by default M_1's default
 loop: D2, D3 and D5's integral action, with the scenario's attitude gains). The law stays defined past a constraint
 violation, so the simulation runs to the end (``terminates_on_violation = False``).
 """
@@ -49,16 +49,16 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState
-from quadguard.controllers.base import (
+from quadguard.control.attitude import AttitudeLoop, AttitudeState
+from quadguard.control.base import (
     AbstractController,
     ControlOutput,
     attitude_stage,
     start_command_filter,
 )
-from quadguard.dynamics import E_Z, PlantState
+from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.errors import QuadguardError
-from quadguard.scenario import Knowledge, Scenario, initial_path_speed
+from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

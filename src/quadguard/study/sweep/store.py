@@ -6,7 +6,7 @@ Layout of ``DIR``::
                                the chunk size, the number of chunks and the columns
     chunks/chunk-00000.parquet one file per finished chunk of runs
     runs.parquet, runs.csv     every run, one row each (written when all chunks exist)
-    report.json, report.md     the aggregate (quadguard.sweep_report)
+    report.json, report.md     the aggregate (quadguard.study.sweep.report)
     *.png                      the figures
 
 Every file is written to a temporary file in the same folder and renamed into place
@@ -15,6 +15,11 @@ does not exist: a sweep killed at any moment loses at most the chunks in flight.
 Running the same command again finds the chunks present and computes only the
 missing ones; a *different* command on the same ``DIR`` is refused, naming what
 differs (:meth:`Store.open`).
+
+One writer at a time: :meth:`Store.open` takes ``DIR/.lock`` (``filelock``, an OS
+advisory lock) and holds it until :meth:`Store.close`, so a second process on the same
+folder is refused at once. The OS drops the lock when its holder dies, so the lock file
+a killed sweep leaves behind does not block the resume.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import filelock
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
@@ -74,9 +80,39 @@ def _describe_difference(old: dict, new: dict) -> str:
 class Store:
     """A sweep's output folder. Create with :meth:`open`."""
 
-    def __init__(self, root: Path, manifest: dict[str, Any]):
+    LOCK_NAME = ".lock"
+
+    def __init__(self, root: Path, manifest: dict[str, Any], lock: filelock.BaseFileLock | None = None):
         self.root = Path(root)
         self.manifest = manifest
+        self._lock = lock
+
+    def close(self) -> None:
+        """Release the folder's lock (the store stays readable)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @classmethod
+    def lock(cls, root: Path) -> filelock.BaseFileLock:
+        """Take ``root``'s lock without waiting, or refuse in one line."""
+        root = Path(root)
+        root.mkdir(parents=True, exist_ok=True)
+        lock = filelock.FileLock(str(root / cls.LOCK_NAME), timeout=0)
+        try:
+            lock.acquire()
+        except filelock.Timeout:
+            raise SweepStoreError(
+                f"{root} is in use by another quadguard sweep (it holds {root / cls.LOCK_NAME}); "
+                "wait for that one to finish, or choose another --out folder"
+            ) from None
+        return lock
 
     # -- layout ---------------------------------------------------------------------
 
@@ -116,6 +152,15 @@ class Store:
                 sweep's.
         """
         root = Path(root)
+        lock = cls.lock(root)
+        try:
+            return cls._open_locked(root, config, config_hash, chunk_size, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _open_locked(cls, root: Path, config: dict, config_hash: str, chunk_size: int, lock) -> "Store":
         mpath = root / "manifest.json"
         if mpath.exists():
             try:
@@ -131,9 +176,9 @@ class Store:
                     "run the same command to resume it, or choose another --out folder (or delete "
                     f"{root}) to start this one"
                 )
-            store = cls(root, manifest)
+            store = cls(root, manifest, lock)
         else:
-            if root.exists() and any(root.iterdir()):
+            if any(p.name != cls.LOCK_NAME for p in root.iterdir()):
                 raise SweepStoreError(
                     f"{root} exists, is not empty and holds no sweep manifest; choose another --out "
                     "folder or empty this one"
@@ -148,7 +193,7 @@ class Store:
             }
             root.mkdir(parents=True, exist_ok=True)
             io.write_json(mpath, manifest)
-            store = cls(root, manifest)
+            store = cls(root, manifest, lock)
         store.chunk_dir.mkdir(parents=True, exist_ok=True)
         for stale in store.chunk_dir.glob(".chunk-*.tmp"):  # left by a killed process
             stale.unlink(missing_ok=True)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.scenario import Mission
+from quadguard.scenario.spec import Mission
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

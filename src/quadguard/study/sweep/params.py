@@ -1,4 +1,4 @@
-"""What a sweep varies: parameter paths into a :class:`~quadguard.scenario.Scenario`,
+"""What a sweep varies: parameter paths into a :class:`~quadguard.scenario.spec.Scenario`,
 the distributions they are drawn from, and the sampling.
 
 A *vary spec* is ``PATH=DIST`` (set the parameter to a draw) or ``PATH*=DIST``
@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadguard.errors import QuadguardError
-from quadguard.expr import expression_params, with_params
+from quadguard.scenario.expr import expression_params, with_params
 
 #: distribution name -> number of arguments (None: one or more)
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "choice": None, "grid": 3}
@@ -173,7 +173,7 @@ class VarySpec:
         nominal: the scenario's value of the selection (numpy).
         leaf_shape: shape of the whole array leaf.
         param: for ``params.NAME``, the name of a scenario-file parameter: every
-            expression that uses it takes the drawn value (``quadguard.expr.with_params``).
+            expression that uses it takes the drawn value (``quadguard.scenario.expr.with_params``).
     """
 
     path: str

@@ -20,7 +20,7 @@ with ``h_s = d alpha_v/ds``, ``H_p = d alpha_v/dp`` and ``H_a = -d alpha_v/dp_a`
     What'     = -n_wa B_a c^T - sigma_wa What,   c = G_1 - H_a^T z_v - z_s v_d,da e_a
     muhat_m'  = n_mu r(|z_v|) - sigma_mu muhat_m,          r(x) = x^2 / sqrt(x^2 + eps_r^2)
 
-then the attitude extraction and adaptive attitude loop of :mod:`quadguard.attitude`.
+then the attitude extraction and adaptive attitude loop of :mod:`quadguard.control.attitude`.
 
 Every partial derivative is automatic: ``g_s, G_2, -G_1`` are ``jax.grad`` of V_p;
 ``h_s, H_p, -H_a`` are ``jax.jacfwd`` of ``alpha_v``; the estimate terms
@@ -52,17 +52,17 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState, robust_gain
-from quadguard.barrier import barrier_gradients, eta_a, eta_e, geometry
-from quadguard.controllers.base import (
+from quadguard.control.attitude import AttitudeLoop, AttitudeState, robust_gain
+from quadguard.control.barrier import barrier_gradients, eta_a, eta_e, geometry
+from quadguard.control.base import (
     AbstractController,
     ControlOutput,
     attitude_stage,
     start_command_filter,
 )
-from quadguard.controllers.observer import AttackerObserver, ObserverState
-from quadguard.dynamics import E_Z, PlantState
-from quadguard.scenario import Knowledge, Scenario, initial_path_speed
+from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.model.rigid_body import E_Z, PlantState
+from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadguard.barrier import geometry
-from quadguard.controllers.base import AbstractController
-from quadguard.scenario import Scenario
+from quadguard.control.barrier import geometry
+from quadguard.control.base import AbstractController
+from quadguard.scenario.spec import Scenario
 from quadguard.simulate import MARGIN_NAMES, outputs, solve
-from quadguard.sweep_params import VarySpec, apply_all
+from quadguard.study.sweep.params import VarySpec, apply_all
 
 #: metric name -> meaning (the columns of runs.parquet after the drawn parameters)
 METRICS = {
@@ -57,7 +57,7 @@ METRICS = {
 
 
 def initial_margins(scenario: Scenario) -> dict[str, jax.Array]:
-    """The t = 0 constraint figures of :func:`quadguard.scenario.feasibility`, traceable
+    """The t = 0 constraint figures of :func:`quadguard.scenario.spec.feasibility`, traceable
     (so a batch can flag infeasible draws instead of raising)."""
     ic, mission = scenario.initial, scenario.mission
     geo = geometry(mission, ic.s0, ic.p0, scenario.attacker.p_a0)
@@ -187,7 +187,7 @@ def make_batch_fn(base: Scenario, controller: AbstractController, specs: tuple[V
     (a sweep with nothing varied still has one); ``values`` holds one array per spec
     with leading axis ``B``. The base scenario and the controller are closed over, so
     jit's cache serves every chunk of the same size with one compilation; keep the
-    returned function (see :func:`quadguard.sweep.batch_fn`) to reuse it.
+    returned function (see :func:`quadguard.study.sweep.runner.batch_fn`) to reuse it.
     """
 
     def batch(run_index, values):

@@ -1,11 +1,11 @@
 """Monte Carlo sweeps: thousands of closed loops as one batched computation.
 
 ``quadguard sweep --scenario S --controller C --n N --seed K --out DIR --vary PATH=DIST ...``
-draws ``N`` parameter sets (:mod:`quadguard.sweep_params`), integrates them in chunks
-of the jitted, vmapped closed loop (:mod:`quadguard.sweep_batch`), writes each
-finished chunk durably (:mod:`quadguard.sweep_store`) and ends with one row per run
+draws ``N`` parameter sets (:mod:`quadguard.study.sweep.params`), integrates them in chunks
+of the jitted, vmapped closed loop (:mod:`quadguard.study.sweep.batch`), writes each
+finished chunk durably (:mod:`quadguard.study.sweep.store`) and ends with one row per run
 in ``runs.parquet``/``runs.csv`` and the aggregate ``report.json``/``report.md`` with
-figures (:mod:`quadguard.sweep_report`). See docs/sweeps.md.
+figures (:mod:`quadguard.study.sweep.report`). See docs/sweeps.md.
 
 * **One compilation.** The chunk size is fixed for a sweep (the last chunk is padded
   with copies of its last run, whose results are dropped), so every chunk has the
@@ -58,7 +58,7 @@ class SweepConfig:
 
     Attributes:
         scenario_ref: built-in scenario name or scenario file path, as given.
-        controller, variant: the controller (``quadguard.cli.make_controller``).
+        controller, variant: the controller (``quadguard.control.make_controller``).
         n: number of runs.
         seed: PRNG seed of the draws.
         vary: ``PATH=DIST`` / ``PATH*=DIST`` specs.
@@ -137,7 +137,7 @@ class Prepared:
 
 
 def _load_scenario(ref: str, duration: float | None, text: str | None):
-    from quadguard import scenarios
+    from quadguard import scenario as scenarios
 
     local = _scenario_file(ref)
     if text is None or (local is not None and local.read_text() == text):
@@ -157,8 +157,8 @@ def _load_scenario(ref: str, duration: float | None, text: str | None):
 def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
     """Load the scenario and controller and resolve every vary spec (errors here name
     the bad path or distribution, before anything is compiled)."""
-    from quadguard.cli import make_controller
-    from quadguard.sweep_params import check_unique, parse_vary
+    from quadguard.control import make_controller
+    from quadguard.study.sweep.params import check_unique, parse_vary
 
     if scenario_text is None:
         scenario_text = _scenario_text(config.scenario_ref)
@@ -190,8 +190,8 @@ def _prepared_from_payload(payload: str) -> Prepared:
 def _compiled_chunk(payload: str, chunk_size: int):
     """The compiled batch program of one sweep and chunk size, compiled once per
     process (see :func:`_prepared_from_payload` on the cache)."""
-    from quadguard.sweep_batch import make_batch_fn
-    from quadguard.sweep_params import sample
+    from quadguard.study.sweep.batch import make_batch_fn
+    from quadguard.study.sweep.params import sample
 
     prep = _prepared_from_payload(payload)
     fn = make_batch_fn(prep.scenario, prep.controller, prep.specs)
@@ -249,8 +249,8 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     import jax
     import pyarrow as pa
 
-    from quadguard.sweep_batch import METRICS
-    from quadguard.sweep_params import sample, value_columns
+    from quadguard.study.sweep.batch import METRICS
+    from quadguard.study.sweep.params import sample, value_columns
 
     prep = _prepared_from_payload(payload)
     hits = _compiled_chunk.cache_info().hits
@@ -401,7 +401,7 @@ class _Progress:
 def compute_chunk_on_worker(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     """:func:`compute_chunk` as a Dask task: also turns on JAX's persistent
     compilation cache in the worker process (``$QUADGUARD_CACHE_DIR``)."""
-    from quadguard.cli import enable_compilation_cache
+    from quadguard.simulate import enable_compilation_cache
 
     enable_compilation_cache()
     return compute_chunk(payload, c, chunk_size)
@@ -461,7 +461,7 @@ def run_sweep(
     Returns:
         A :class:`SweepOutcome`.
     """
-    from quadguard.sweep_store import Store
+    from quadguard.study.sweep.store import Store
 
     t_start = time.perf_counter()
     prep = prepare(config)
@@ -471,46 +471,47 @@ def run_sweep(
     elif not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise SweepError(f"--chunk-size must be a whole number >= 1; got {chunk_size!r}")
     store = Store.open(Path(out), prep.identity, prep.identity_hash, chunk_size)
-    if "scenario_ref" not in store.manifest:
-        store.update_manifest(scenario_ref=config.scenario_ref, parameter_columns=prep.parameter_columns)
-    chunk_size = store.chunk_size
-    missing = store.missing_chunks()
-    if max_chunks is not None:
-        missing = missing[:max_chunks]
-    done_runs = prep.config.n - sum(len(store.chunk_runs(c)) for c in store.missing_chunks())
-    progress = _Progress(prep.config.n, done_runs, quiet)
-    payload = prep.payload()
-    compile_events: list[tuple[int, float]] = []
-    computed = []
-    t_loop = time.perf_counter()
-    try:
-        if missing:
-            if dask is None:
-                progress.note(f"compiling the batched closed loop ({chunk_size} runs per chunk) ...")
-                results = (compute_chunk(payload, c, chunk_size) for c in missing)
-            else:
-                progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
-                results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
-            for res in results:
-                store.write_chunk(res["chunk"], res["table"])
-                computed.append(res["chunk"])
-                if res["compiled"]:
-                    compile_events.append((res["pid"], res["compile_s"]))
-                progress.advance(res["table"].num_rows)
-    finally:
-        progress.close()
-    t_computed = time.perf_counter()
-    report = None
-    if not store.missing_chunks():
-        compile_here = sum(sec for pid, sec in compile_events if pid == os.getpid())
-        timing = {
-            "this_invocation": True,
-            "chunks_computed": len(computed),
-            "setup_s": t_loop - t_start,
-            "compile_s": compile_here,
-            "compute_s": t_computed - t_loop - compile_here,
-        }
-        report = finalize(store, prep, figures=figures, timing=timing)
+    with store:  # the folder is locked for the sweep's life
+        if "scenario_ref" not in store.manifest:
+            store.update_manifest(scenario_ref=config.scenario_ref, parameter_columns=prep.parameter_columns)
+        chunk_size = store.chunk_size
+        missing = store.missing_chunks()
+        if max_chunks is not None:
+            missing = missing[:max_chunks]
+        done_runs = prep.config.n - sum(len(store.chunk_runs(c)) for c in store.missing_chunks())
+        progress = _Progress(prep.config.n, done_runs, quiet)
+        payload = prep.payload()
+        compile_events: list[tuple[int, float]] = []
+        computed = []
+        t_loop = time.perf_counter()
+        try:
+            if missing:
+                if dask is None:
+                    progress.note(f"compiling the batched closed loop ({chunk_size} runs per chunk) ...")
+                    results = (compute_chunk(payload, c, chunk_size) for c in missing)
+                else:
+                    progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
+                    results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
+                for res in results:
+                    store.write_chunk(res["chunk"], res["table"])
+                    computed.append(res["chunk"])
+                    if res["compiled"]:
+                        compile_events.append((res["pid"], res["compile_s"]))
+                    progress.advance(res["table"].num_rows)
+        finally:
+            progress.close()
+        t_computed = time.perf_counter()
+        report = None
+        if not store.missing_chunks():
+            compile_here = sum(sec for pid, sec in compile_events if pid == os.getpid())
+            timing = {
+                "this_invocation": True,
+                "chunks_computed": len(computed),
+                "setup_s": t_loop - t_start,
+                "compile_s": compile_here,
+                "compute_s": t_computed - t_loop - compile_here,
+            }
+            report = finalize(store, prep, figures=figures, timing=timing)
     return SweepOutcome(
         out=Path(out),
         n_runs=prep.config.n,
@@ -546,7 +547,7 @@ def finalize(
     report.json with the time this step took."""
     t0 = time.perf_counter()
     from quadguard import io
-    from quadguard.sweep_report import (
+    from quadguard.study.sweep.report import (
         aggregate,
         classify_rows,
         markdown,
@@ -554,7 +555,7 @@ def finalize(
         plot_margin_scatter,
         plot_worst_runs,
     )
-    from quadguard.sweep_store import write_csv, write_parquet
+    from quadguard.study.sweep.store import write_csv, write_parquet
 
     table = store.read_all()
     write_parquet(store.root / "runs.parquet", table)
@@ -589,7 +590,7 @@ def finalize(
 
 def run_scenario(prep: Prepared, i: int):
     """The scenario of run ``i`` (its parameters re-drawn from the seed)."""
-    from quadguard.sweep_params import apply_all, sample
+    from quadguard.study.sweep.params import apply_all, sample
 
     if not (0 <= i < prep.config.n):
         raise SweepError(f"run {i} does not exist; this sweep has runs 0 to {prep.config.n - 1}")
@@ -613,16 +614,16 @@ def rerun(prep: Prepared, i: int, out: Path, *, figures: bool = True, quiet: boo
     Returns the run's summary (with the sweep row's metrics under ``sweep_row`` when
     the sweep has stored that run)."""
     from quadguard import io
-    from quadguard.cli import run_and_write
-    from quadguard.sweep_params import sample, value_columns
+    from quadguard.study.run import run_and_write
+    from quadguard.study.sweep.params import sample, value_columns
 
     scenario = run_scenario(prep, i)
     folder = Path(out) / f"rerun-{i:05d}"
     try:
-        import quadguard.plots  # noqa: F401
+        import quadguard.plots.figures  # noqa: F401
     except ImportError:
         if figures and not quiet:
-            print("quadguard.plots is not available; writing the rerun without figures", file=sys.stderr)
+            print("quadguard.plots.figures is not available; writing the rerun without figures", file=sys.stderr)
         figures = False
     _, summ = run_and_write(scenario, prep.controller, folder, figures=figures, quiet=quiet)
     values = sample(list(prep.specs), prep.config.seed, np.array([i]))
@@ -663,7 +664,7 @@ def _stored_row(out: Path, i: int) -> dict[str, Any] | None:
 def _sweep_section(ref: str) -> list[str]:
     """The ``[sweep]`` table of a scenario file as ``PATH=DIST`` specs (none for a
     built-in). The table maps paths to distribution strings
-    (:func:`quadguard.scenario_file.load_scenario_file` reads and flattens it), e.g.::
+    (:func:`quadguard.scenario.file.load_scenario_file` reads and flattens it), e.g.::
 
         [sweep]
         "attacker.p_a0[0]" = "uniform(0, 2)"
@@ -672,7 +673,7 @@ def _sweep_section(ref: str) -> list[str]:
     path = _scenario_file(ref)
     if path is None:
         return []
-    from quadguard.scenario_file import load_scenario_file
+    from quadguard.scenario.file import load_scenario_file
 
     table = load_scenario_file(path, check=False).sweep or {}
     return [f"{k.strip()}={v}" for k, v in table.items()]
@@ -704,7 +705,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
 
 
 def _cmd_sweep(args) -> int:
-    from quadguard.cli import enable_compilation_cache
+    from quadguard.simulate import enable_compilation_cache
 
     enable_compilation_cache()
     config, options = config_from_args(args)
@@ -715,7 +716,7 @@ def _cmd_sweep(args) -> int:
         if mpath.exists():
             manifest = json.loads(mpath.read_text())
             if manifest.get("config_hash") != prep.identity_hash:
-                from quadguard.sweep_store import _describe_difference
+                from quadguard.study.sweep.store import _describe_difference
 
                 raise SweepError(
                     f"--rerun {args.rerun}: {out} holds a different sweep "
@@ -752,7 +753,7 @@ def _cmd_sweep(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register ``quadguard sweep``."""
-    from quadguard.cli import add_controller_options, add_scenario_options
+    from quadguard.study.options import add_controller_options, add_scenario_options
 
     p = subparsers.add_parser(
         "sweep",

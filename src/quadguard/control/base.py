@@ -2,7 +2,7 @@
 
 A controller is an ``eqx.Module`` with a continuous-time internal state (adaptive
 estimates, path parameter, filters) that is integrated together with the plant. It
-sees only a :class:`~quadguard.scenario.Knowledge` - the mission, its design
+sees only a :class:`~quadguard.scenario.spec.Knowledge` - the mission, its design
 constants, ``m`` and ``g`` - and the measured plant state and attacker position; it
 never sees the attacker law, ``J`` or the disturbances.
 """
@@ -15,8 +15,8 @@ from typing import Any, NamedTuple
 import equinox as eqx
 from jaxtyping import Array, Float, PyTree
 
-from quadguard.dynamics import PlantState
-from quadguard.scenario import Knowledge, Scenario
+from quadguard.model.rigid_body import PlantState
+from quadguard.scenario.spec import Knowledge, Scenario
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
@@ -82,8 +82,8 @@ class AttitudeStage(NamedTuple):
 
 def attitude_stage(loop, t: Scalar, u: Vec3, plant: PlantState, state, knowledge: Knowledge) -> AttitudeStage:
     """Eqs (57)-(59) on the thrust vector ``u``, then the attitude loop ``loop``
-    (an :class:`~quadguard.attitude.AttitudeLoop`) on ``state`` (its AttitudeState)."""
-    from quadguard.attitude import extract_attitude
+    (an :class:`~quadguard.control.attitude.AttitudeLoop`) on ``state`` (its AttitudeState)."""
+    from quadguard.control.attitude import extract_attitude
 
     design = knowledge.design
     cmd = extract_attitude(u, knowledge.mission.psi_d(t))

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from quadguard.errors import InfeasibleScenarioError
-from quadguard.rbf import RBFNetwork
+from quadguard.scenario.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

@@ -28,12 +28,12 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.dynamics import (
+from quadguard.model.rigid_body import (
     euler_rate_matrix,
     euler_rate_matrix_inverse,
     euler_rate_matrix_inverse_dot,
 )
-from quadguard.scenario import AttitudeGains
+from quadguard.scenario.spec import AttitudeGains
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

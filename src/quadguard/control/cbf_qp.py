@@ -76,17 +76,17 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from quadguard.attitude import AttitudeLoop, AttitudeState
-from quadguard.controllers.base import (
+from quadguard.control.attitude import AttitudeLoop, AttitudeState
+from quadguard.control.base import (
     AbstractController,
     ControlOutput,
     attitude_stage,
     start_command_filter,
 )
-from quadguard.controllers.observer import AttackerObserver, ObserverState
-from quadguard.dynamics import E_Z, PlantState
+from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.errors import QuadguardError
-from quadguard.scenario import Knowledge, Scenario, initial_path_speed
+from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]

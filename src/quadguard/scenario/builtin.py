@@ -5,15 +5,14 @@ open")."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import jax.numpy as jnp
 
-from quadguard.attacker import PaperAttackerLaw
-from quadguard.disturbances import CosineDisturbance
+from quadguard.model.attacker import PaperAttackerLaw
+from quadguard.model.disturbances import CosineDisturbance
 from quadguard.errors import ScenarioError
-from quadguard.rbf import RBFNetwork
-from quadguard.scenario import (
+from quadguard.scenario.rbf import RBFNetwork
+from quadguard.scenario.spec import (
     Attacker,
     AttitudeGains,
     Cylinder,
@@ -188,25 +187,3 @@ def get(name: str, **kwargs) -> Scenario:
             "or give the path of a scenario file (.toml)"
         ) from None
     return factory(**kwargs)
-
-
-def load(name_or_path: str | Path, duration: float | None = None) -> Scenario:
-    """A built-in scenario by name, or a scenario file (``.toml``) by path.
-
-    ``duration`` overrides the horizon.
-    """
-    text = str(name_or_path)
-    if text in BUILTIN:
-        sc = get(text)
-    else:
-        path = Path(text)
-        if path.suffix.lower() != ".toml" and not path.exists():
-            return get(text)  # raises with the list of built-ins
-        from quadguard.scenario_file import load_scenario
-
-        sc = load_scenario(path)
-    if duration is not None:
-        if not (duration > 0):
-            raise ScenarioError(f"duration must be a positive number of seconds; got {duration}")
-        sc = dataclasses.replace(sc, duration=float(duration))
-    return sc

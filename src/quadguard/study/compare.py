@@ -58,7 +58,7 @@ class ControllerSpec:
     """One entry of ``--controllers``: a controller name and its variant.
 
     Attributes:
-        name: a key of :data:`quadguard.controllers.CONTROLLERS`.
+        name: a key of :data:`quadguard.control.CONTROLLERS`.
         variant: ``default`` or (composite barrier) ``printed``.
     """
 
@@ -82,8 +82,8 @@ def parse_controllers(items: Sequence[str]) -> list[ControllerSpec]:
     Raises:
         QuadguardError: an unknown controller or variant, or a controller named twice.
     """
-    from quadguard.cli import VARIANTS
-    from quadguard.controllers import CONTROLLERS
+    from quadguard.control import VARIANTS
+    from quadguard.control import CONTROLLERS
 
     specs: list[ControllerSpec] = []
     for item in items:
@@ -178,7 +178,7 @@ def run_one(scenario, spec: ControllerSpec, out_dir: Path, *, figures: bool = Tr
     """Simulate one controller and write its run folder (as ``quadguard run`` does,
     with the comparison keys added to its ``summary.json``)."""
     from quadguard import io
-    from quadguard.cli import make_controller
+    from quadguard.control import make_controller
     from quadguard.simulate import simulate
 
     controller = make_controller(spec.name, spec.variant)
@@ -188,7 +188,7 @@ def run_one(scenario, spec: ControllerSpec, out_dir: Path, *, figures: bool = Tr
     out_dir.mkdir(parents=True, exist_ok=True)
     io.write_trajectory_csv(out_dir / "trajectory.csv", result)
     if figures:
-        from quadguard import plots
+        from quadguard.plots import figures as plots
 
         entry["figures"] = [p.name for p in plots.plot_run(result, out_dir)]
     io.write_json(out_dir / "summary.json", entry)
@@ -218,7 +218,7 @@ def run_comparison(
         ``(results, comparison)``: label -> result, and the ``comparison.json`` dict.
     """
     from quadguard import io
-    from quadguard.scenario import check_feasible
+    from quadguard.scenario.spec import check_feasible
 
     check_feasible(scenario)
     out = Path(out)
@@ -375,7 +375,7 @@ def plot_margin_comparison(results: Mapping[str, SimulationResult]):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from quadguard import plots
+    from quadguard.plots import figures as plots
     from quadguard.metrics import violation_intervals
 
     if not results:
@@ -426,7 +426,7 @@ def plot_margin_comparison(results: Mapping[str, SimulationResult]):
 
 def write_comparison_figures(results: Mapping[str, SimulationResult], out: Path) -> list[Path]:
     """Write :data:`COMPARISON_FIGURES` into ``out``; returns their paths."""
-    from quadguard import plots
+    from quadguard.plots import figures as plots
 
     out = Path(out)
     makers = (plots.plot_safety_comparison, plots.plot_trajectory_overlay, plot_margin_comparison)
@@ -527,7 +527,8 @@ def run_matrix(
 ) -> dict[str, Any]:
     """:func:`run_comparison` on every scenario, each into ``out/<scenario>``, and the
     matrix ``out/matrix.json`` / ``out/matrix.md`` over all of them."""
-    from quadguard import io, scenarios
+    from quadguard import io
+    from quadguard import scenario as scenarios
 
     out = Path(out)
     loaded = [scenarios.load(name, duration=duration) for name in scenario_names]  # bad input fails first
@@ -557,8 +558,8 @@ def run_matrix(
 def _cmd_compare(args) -> int:
     from rich.console import Console
 
-    from quadguard import scenarios
-    from quadguard.cli import enable_compilation_cache
+    from quadguard import scenario as scenarios
+    from quadguard.simulate import enable_compilation_cache
 
     console = Console(stderr=True)
     specs = parse_controllers(args.controllers)

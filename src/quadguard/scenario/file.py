@@ -1,11 +1,11 @@
 """Scenario files: a scenario as TOML data, validated before anything runs.
 
-A scenario file holds everything :class:`~quadguard.scenario.Scenario` holds - the
+A scenario file holds everything :class:`~quadguard.scenario.spec.Scenario` holds - the
 mission functions ``p_d(s, d_a)``, ``v_d(s, d_a)``, ``Omega_a(s)``,
 ``Omega_H(s, d_a)``, ``psi_d(t)`` and ``eps``; the plant ``m, J, g, N_1(t), N_2(t)``;
 the attacker law ``v_a`` and start; the design gains, adaptation rates and RBF
 network; initial conditions and estimates; horizon, solver settings and obstacles.
-Functions are expression text in the small language of :mod:`quadguard.expr`,
+Functions are expression text in the small language of :mod:`quadguard.scenario.expr`,
 compiled to JAX functions (derivatives by autodiff); nothing from a file is ever
 executed. The format reference is ``docs/scenario-files.md``.
 
@@ -30,6 +30,7 @@ Public functions: :func:`load_scenario`, :func:`load_scenario_file`,
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import re
@@ -47,10 +48,11 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from quadguard.attacker import PaperAttackerLaw, PursuitAttackerLaw
-from quadguard.disturbances import CosineDisturbance, ZeroDisturbance
+from quadguard.model.attacker import PaperAttackerLaw, PursuitAttackerLaw
+from quadguard.model.disturbances import CosineDisturbance, ZeroDisturbance
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
-from quadguard.expr import (
+from quadguard.scenario import builtin
+from quadguard.scenario.expr import (
     ATTACKER_VARIABLES,
     RESERVED_NAMES,
     Expression,
@@ -61,8 +63,8 @@ from quadguard.expr import (
     compile_vector,
     expression_params,
 )
-from quadguard.rbf import RBFNetwork
-from quadguard.scenario import (
+from quadguard.scenario.rbf import RBFNetwork
+from quadguard.scenario.spec import (
     Attacker,
     AttitudeGains,
     Cylinder,
@@ -835,18 +837,17 @@ def _plus(terms: list[str]) -> str:
 
 def _builtin_sources() -> dict[Any, tuple[str, ...]]:
     """Expression text of the built-in scenarios' Python mission functions."""
-    from quadguard import scenarios
 
     return {
-        scenarios.paper_p_d: (
+        builtin.paper_p_d: (
             "0.25*s + 0.85/d_a + 0.6",
             "3.5*sin(0.2*s) + 0.85/d_a + 0.6",
             "-0.4*s + 1.15/d_a + 2.5",
         ),
-        scenarios.paper_v_d: ("1.5 - exp(-0.5*s) + 2.0/d_a",),
-        scenarios.paper_Omega_a: ("2.0 - exp(-0.1*s)",),
-        scenarios.paper_Omega_H: ("7.1*exp(-0.13*s) - 4.5/d_a + 1.0",),
-        scenarios.zero_yaw: ("0",),
+        builtin.paper_v_d: ("1.5 - exp(-0.5*s) + 2.0/d_a",),
+        builtin.paper_Omega_a: ("2.0 - exp(-0.1*s)",),
+        builtin.paper_Omega_H: ("7.1*exp(-0.13*s) - 4.5/d_a + 1.0",),
+        builtin.zero_yaw: ("0",),
     }
 
 
@@ -891,7 +892,7 @@ def _sources(fn, what: str, n: int) -> tuple[str, ...]:
         except (KeyError, TypeError):
             raise ScenarioError(
                 f"cannot write {what} as a scenario file: it is a Python function, not an expression; "
-                "build it with quadguard.expr.compile_expression / compile_vector to save it"
+                "build it with quadguard.scenario.expr.compile_expression / compile_vector to save it"
             ) from None
     if len(out) != n:
         raise ScenarioError(f"cannot write {what}: expected {n} component(s), got {len(out)}")
@@ -913,7 +914,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
     f = _toml_float
     L: list[str] = [
         "# quadguard scenario file; format: docs/scenario-files.md",
-        "# Functions are expressions (quadguard.expr); frame: z points down.",
+        "# Functions are expressions (quadguard.scenario.expr); frame: z points down.",
         f"name = {_toml_str(sc.name)}",
         f"description = {_toml_str(sc.description)}",
         f"duration = {f(sc.duration, 'duration')}  # horizon, s",
@@ -1050,14 +1051,34 @@ def _cmd_check(args) -> int:
     return 0
 
 
+
+def load(name_or_path: str | Path, duration: float | None = None) -> Scenario:
+    """A built-in scenario by name, or a scenario file (``.toml``) by path.
+
+    ``duration`` overrides the horizon.
+    """
+    text = str(name_or_path)
+    if text in builtin.BUILTIN:
+        sc = builtin.get(text)
+    else:
+        path = Path(text)
+        if path.suffix.lower() != ".toml" and not path.exists():
+            return builtin.get(text)  # raises with the list of built-ins
+        sc = load_scenario(path)
+    if duration is not None:
+        if not (duration > 0):
+            raise ScenarioError(f"duration must be a positive number of seconds; got {duration}")
+        sc = dataclasses.replace(sc, duration=float(duration))
+    return sc
+
+
 def _cmd_show(args) -> int:
-    from quadguard import scenarios
 
     path = Path(args.scenario)
-    if args.scenario not in scenarios.BUILTIN and (path.suffix.lower() == ".toml" or path.exists()):
+    if args.scenario not in builtin.BUILTIN and (path.suffix.lower() == ".toml" or path.exists()):
         sc, sweep = load_scenario_file(path)
     else:
-        sc, sweep = scenarios.load(args.scenario), None
+        sc, sweep = load(args.scenario), None
     sys.stdout.write(dump_scenario(sc, sweep))
     return 0
 
@@ -1075,6 +1096,7 @@ def add_parser(subparsers) -> None:
 
 
 __all__ = [
+    "load",
     "FIELD_VARIABLES",
     "ScenarioFile",
     "ScenarioWarning",

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from quadguard.plots import save_figure
+from quadguard.plots.figures import save_figure
 from quadguard.simulate import MARGIN_NAMES
 
 Z95 = 1.959963984540054

@@ -1,0 +1,24 @@
+"""Command-line options shared by every study that simulates (``run``, ``compare``, ``sweep``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from quadguard.control import VARIANTS
+
+
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """``--scenario`` and ``--duration``, shared by every command that simulates."""
+    p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
+    p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
+
+
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """``--controller`` and ``--variant`` (see :func:`make_controller`)."""
+    p.add_argument("--controller", default="composite_barrier", help="controller name")
+    p.add_argument(
+        "--variant",
+        default="default",
+        choices=VARIANTS,
+        help="composite-barrier variant: 'default' (D1-D5, docs/deviations.md), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
+    )
