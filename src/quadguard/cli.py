@@ -1,6 +1,6 @@
 """The ``quadguard`` command line: a thin layer over the library.
 
-Subcommands: ``run`` (here), and ``compare``, ``scenario``, ``sweep``, each
+Subcommands: ``run`` and ``animate`` (here), and ``compare``, ``scenario``, ``sweep``, each
 registered by its own module through ``add_parser(subparsers)``. Exit codes:
 0 success, 1 the run ended early (constraint violated, solver stopped), 2 bad
 input (the message names what is wrong and how to fix it).
@@ -27,8 +27,18 @@ def _cmd_run(args) -> int:
     enable_compilation_cache()
     scenario = scenarios.load(args.scenario, duration=args.duration)
     controller = make_controller(args.controller, args.variant)
-    _, summ = run_and_write(scenario, controller, Path(args.out), figures=not args.no_figures)
+    _, summ = run_and_write(
+        scenario, controller, Path(args.out), figures=not args.no_figures, animate=args.animate, html=args.html
+    )
     return 0 if summ["status"] == "completed" else 1
+
+
+def _cmd_animate(args) -> int:
+    from quadguard.plots.animation import animate_run_dir
+
+    out = animate_run_dir(args.run_dir, args.out, fps=args.fps, speed=args.speed)
+    print(f"wrote {out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_controller_options(run)
     run.add_argument("--out", default="results/paper", help="output folder")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run.add_argument("--animate", action="store_true", help="also write DIR/flight.mp4, the 3-D flight (bundled ffmpeg)")
+    run.add_argument("--html", action="store_true", help="also write DIR/flight.html, an interactive view (needs quadguard[html])")
     run.set_defaults(func=_cmd_run)
+
+    an = sub.add_parser("animate", help="write the MP4 of a run folder written by 'quadguard run'")
+    an.add_argument("run_dir", help="a folder written by 'quadguard run --out DIR'")
+    an.add_argument("--out", default=None, help="video file (.mp4 or .gif; default RUN_DIR/flight.mp4)")
+    an.add_argument("--fps", type=int, default=15, help="frames per second (default 15)")
+    an.add_argument("--speed", type=float, default=1.0, help="seconds of flight per second of video (default 1)")
+    an.set_defaults(func=_cmd_animate)
 
     for modname in SUBCOMMAND_MODULES:
         try:

@@ -85,3 +85,34 @@ def write_trajectory_csv(path: Path, result: SimulationResult) -> None:
     lines = [",".join(names)]
     lines += [",".join(f"{x:.10g}" for x in row) for row in rows]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def read_trajectory_csv(run_dir: Path) -> tuple[str, np.ndarray, dict[str, np.ndarray]]:
+    """Read back a run folder written by ``quadguard run``: the scenario's name (from
+    summary.json), the saved times and the signals of :data:`CSV_COLUMNS`."""
+    from quadguard.errors import QuadguardError
+
+    run_dir = Path(run_dir)
+    csv = run_dir / "trajectory.csv"
+    if not csv.is_file():
+        raise QuadguardError(f"{run_dir} holds no trajectory.csv; give a folder written by 'quadguard run --out DIR'")
+    try:
+        data = np.genfromtxt(csv, delimiter=",", names=True)
+    except ValueError as exc:
+        raise QuadguardError(f"{csv} is not a quadguard trajectory ({exc}); rerun 'quadguard run'") from None
+    missing = [c for c, _, _ in CSV_COLUMNS if c not in (data.dtype.names or ())]
+    if missing or data.size < 2:
+        raise QuadguardError(f"{csv} lacks the columns {missing} or has under two rows; rerun 'quadguard run'")
+    signals: dict[str, np.ndarray] = {}
+    for col, key, comp in CSV_COLUMNS:
+        if key == "t":
+            continue
+        if comp is None:
+            signals[key] = np.asarray(data[col], dtype=float)
+        else:
+            signals.setdefault(key, np.zeros((data.size, 3)))[:, comp] = data[col]
+    try:
+        name = json.loads((run_dir / "summary.json").read_text())["scenario"]
+    except (OSError, ValueError, KeyError):
+        name = run_dir.name
+    return name, np.asarray(data["t"], dtype=float), signals

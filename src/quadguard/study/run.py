@@ -70,11 +70,19 @@ def print_summary_table(summary: dict, console=None) -> None:
             )
 
 
-def run_and_write(scenario, controller, out: Path, *, figures: bool = True, quiet: bool = False):
-    """Simulate, write summary.json, trajectory.csv and figures into ``out``.
+def run_and_write(
+    scenario, controller, out: Path, *, figures: bool = True, quiet: bool = False, animate: bool = False, html: bool = False
+):
+    """Simulate, write summary.json, trajectory.csv and figures into ``out``; with
+    ``animate`` also ``flight.mp4`` (:mod:`quadguard.plots.animation`), with ``html``
+    ``flight.html`` (:mod:`quadguard.plots.html`, needs plotly).
 
     Whatever was computed is written even when the run ends early.
     """
+    if html:  # refuse before the run, not after it
+        from quadguard.plots.html import _require_plotly
+
+        _require_plotly()
     from quadguard import io, metrics
     from quadguard.simulate import simulate
 
@@ -87,7 +95,16 @@ def run_and_write(scenario, controller, out: Path, *, figures: bool = True, quie
 
         summ["figures"] = [str(p.name) for p in plots.plot_run(result, out)]
     io.write_json(out / "summary.json", summ)
+    extra = []
+    if animate:
+        from quadguard.plots.animation import animate as write_animation
+
+        extra.append(write_animation(result, out / "flight.mp4").name)
+    if html:
+        from quadguard.plots.html import write_html
+
+        extra.append(write_html(scenario.name, result.t, result.signals, out / "flight.html").name)
     if not quiet:
         print_summary_table(summ)
-        print(f"wrote {out}/summary.json, trajectory.csv" + (" and figures" if figures else ""))
+        print(f"wrote {out}/summary.json, trajectory.csv" + (" and figures" if figures else "") + "".join(f", {e}" for e in extra))
     return result, summ
