@@ -60,6 +60,7 @@ TARGETS = {
     "compile_warm_s": ("<", 5.0),
     "sweep_1000_wall_s": ("<=", 60.0),
     "peak_rss_mb": ("<", 4096.0),
+    "animate_paper_s": ("<", 60.0),
 }
 
 
@@ -248,6 +249,20 @@ def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int, tag: str = "")
     }
 
 
+def bench_animate(duration: float) -> dict:
+    """Writing flight.mp4 of the paper run (the part `quadguard run --animate` adds)."""
+    import quadguard as qg
+    from quadguard.plots.animation import animate
+
+    result = qg.simulate(qg.scenario.paper(duration=duration), qg.CompositeBarrier())
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        out = animate(result, Path(tmp) / "flight.mp4")
+        wall = time.perf_counter() - t0
+        size = out.stat().st_size
+    return {"wall_s": wall, "bytes": size, "writer": out.suffix}
+
+
 def bench_full_horizon(batch: int, duration: float) -> dict:
     """The batched program over the paper's full 20-s horizon at one small batch."""
     return bench_sweep(duration, [batch])[str(batch)]
@@ -295,6 +310,8 @@ def main(argv=None) -> int:
         if args.full_horizon_batch > 0:
             print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
             full = bench_full_horizon(args.full_horizon_batch, duration)
+        print("animation of the paper run ...", flush=True)
+        anim = bench_animate(duration)
     self_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     child_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     result.update(
@@ -314,7 +331,9 @@ def main(argv=None) -> int:
             "sweep_1000_wall_s": s1000["wall_s"],
             "sweep_1000_peak_rss_mb": s1000["peak_rss_mb"],
             "peak_rss_mb": max(self_rss, child_rss),
+            "animate_paper_s": anim["wall_s"],
             "details": {
+                "animate": anim,
                 "compile": comp,
                 "compile_EQX_ON_ERROR_nan": comp_nan,
                 "profile": prof,
@@ -389,6 +408,7 @@ def print_table(r: dict) -> None:
               f"{r['compile_cold_s_EQX_ON_ERROR_nan']:.3g} / {r['compile_warm_s_EQX_ON_ERROR_nan']:.3g}", "")
     row("paper run wall after compile (s)", "paper_run_wall_s")
     row("paper run solver steps", "paper_run_steps", "{:d}")
+    row("flight.mp4 of the paper run (s)", "animate_paper_s")
     row("paper real-time factor", "paper_realtime_factor")
     for b, v in r["sweep_runs_per_s"].items():
         t.add_row(f"sweep runs/s, batch {b} ({r['sweep_horizon_s']:g}-s horizon)", f"{v:.3g}", "")
