@@ -1,5 +1,7 @@
-"""Publication figures: the house style (:mod:`.style`) and the figures of one run
-(:mod:`.figures`, Figs 4-10 of the paper); comparison overlays take several runs."""
+"""Publication figures, by what is plotted: the house style (:mod:`.style`), one run
+(:mod:`.figures`, Figs 4-10 of the paper), a comparison of controllers (:mod:`.compare`),
+a sweep (:mod:`.sweep`), the animation (:mod:`.animation`) and the interactive view
+(:mod:`.html`, needs plotly)."""
 
 from quadguard.plots import figures, style  # noqa: F401
 from quadguard.plots.figures import *  # noqa: F403

@@ -28,28 +28,21 @@ Conventions shared by every figure:
 
 from __future__ import annotations
 
-import functools
-import math
 import os
 import secrets
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from types import MappingProxyType
-from typing import Any
 
 import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
-from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
-from matplotlib.transforms import blended_transform_factory
 
 from quadguard.errors import QuadguardError
-from quadguard.metrics import violation_intervals
-from quadguard.simulate import MARGIN_NAMES, SimulationResult
+
+from quadguard.simulate import SimulationResult
 
 from quadguard.plots.style import (  # noqa: F401
     SINGLE_COLUMN,

@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-import secrets
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
+
 from types import MappingProxyType
 from typing import Any
 
@@ -18,14 +16,14 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Patch
+
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 from matplotlib.transforms import blended_transform_factory
 
 from quadguard.errors import QuadguardError
 from quadguard.metrics import violation_intervals
 from quadguard.simulate import MARGIN_NAMES, SimulationResult
+
 
 # --- house style ----------------------------------------------------------------------
 

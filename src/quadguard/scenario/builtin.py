@@ -4,8 +4,6 @@ open")."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 
 from quadguard.model.attacker import PaperAttackerLaw

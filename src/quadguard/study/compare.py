@@ -33,24 +33,13 @@ from typing import Any
 import numpy as np
 
 from quadguard.errors import QuadguardError
+from quadguard.plots.compare import COMPARISON_FIGURES, write_comparison_figures
 from quadguard.simulate import MARGIN_NAMES, SimulationResult
 
 #: the controllers ``quadguard compare`` runs by default (M_1, M_2, M_3)
 DEFAULT_CONTROLLERS: tuple[str, ...] = ("composite_barrier", "potential_field", "cbf_qp")
 
-#: figure files written by :func:`write_comparison_figures`
-COMPARISON_FIGURES: tuple[str, ...] = (
-    "fig4_safety_comparison.png",
-    "trajectory_overlay.png",
-    "margins_comparison.png",
-)
 
-_MARGIN_LABEL = {
-    "safety": r"$d_\mathrm{a} - \Omega_\mathrm{a}$",
-    "upper": r"$\Omega_\mathrm{H} - d_\mathrm{e}$",
-    "lower": r"$d_\mathrm{e} - \varepsilon$",
-    "bound": r"$\Omega_\mathrm{H} - 2\varepsilon$",
-}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -363,81 +352,6 @@ def comparison_markdown(comparison: Mapping[str, Any]) -> str:
 # --- figures --------------------------------------------------------------------------
 
 
-def plot_margin_comparison(results: Mapping[str, SimulationResult]):
-    """Every constraint margin of every controller against time, one panel per
-    constraint; each violation interval is shaded in the run's colour and labelled
-    with its depth and duration.
-
-    Returns:
-        A matplotlib Figure (Agg canvas, no pyplot state).
-    """
-    import matplotlib
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from quadguard.plots import figures as plots
-    from quadguard.metrics import violation_intervals
-
-    if not results:
-        raise QuadguardError("pass the runs to compare as a non-empty dict {controller name: SimulationResult}")
-    with matplotlib.rc_context(dict(plots.STYLE)):
-        fig = Figure(figsize=(plots.DOUBLE_COLUMN, 6.0), layout="constrained")
-        FigureCanvasAgg(fig)
-        axes = fig.subplots(len(MARGIN_NAMES), 1, sharex=True)
-        for ax, name in zip(axes, MARGIN_NAMES):
-            lows, notes = [], []
-            for i, (label, res) in enumerate(results.items()):
-                colour = plots.RUN_COLOURS[i % len(plots.RUN_COLOURS)]
-                t = np.asarray(res.t)
-                margin = np.asarray(res.signals[f"margin_{name}"])
-                finite = np.isfinite(margin)
-                ax.plot(t[finite], margin[finite], color=colour, label=label)
-                lows.append(np.nanmin(margin[finite]) if finite.any() else 0.0)
-                for iv in violation_intervals(t, margin):
-                    ax.axvspan(iv["t_start"], iv["t_end"], color=colour, alpha=0.15, lw=0)
-                    notes.append(
-                        (colour, f"{label}: {iv['t_start']:.2f}-{iv['t_end']:.2f} s, "
-                                 f"depth {iv['depth']:.3g} m, {iv['duration_s']:.2f} s")
-                    )
-                if res.status != "completed":
-                    ax.axvline(float(t[-1]), color=colour, ls="-.", lw=0.8)
-            # each violation interval, listed in the run's colour
-            for k, (colour, text) in enumerate(reversed(notes)):
-                ax.text(0.01, 0.05 + 0.13 * k, text, transform=ax.transAxes, fontsize=6, color=colour,
-                        ha="left", va="bottom", zorder=6,
-                        bbox=dict(boxstyle="square,pad=0.15", fc="white", ec="none", alpha=0.8))
-            ax.axhline(0.0, color="k", lw=0.7)
-            ax.set_ylabel(f"{_MARGIN_LABEL[name]} (m)")
-            # keep the bulk visible when a run blows up at its end
-            bulk = [
-                np.percentile(np.asarray(r.signals[f"margin_{name}"])[np.isfinite(r.signals[f"margin_{name}"])], 99)
-                for r in results.values()
-                if np.isfinite(r.signals[f"margin_{name}"]).any()
-            ]
-            top = max(bulk) if bulk else 1.0
-            low = min(min(lows), 0.0)
-            pad = 0.12 * (top - low) if top > low else 1.0
-            ax.set_ylim(low - pad - 0.13 * len(notes) * (top - low + 2 * pad), top + pad)
-        axes[0].legend(loc="upper right")
-        axes[-1].set_xlabel(r"time $t$ (s)")
-        fig.suptitle("constraint margins (negative: violated; shaded: violation interval, depth and duration)")
-    return fig
-
-
-def write_comparison_figures(results: Mapping[str, SimulationResult], out: Path) -> list[Path]:
-    """Write :data:`COMPARISON_FIGURES` into ``out``; returns their paths."""
-    from quadguard.plots import figures as plots
-
-    out = Path(out)
-    makers = (plots.plot_safety_comparison, plots.plot_trajectory_overlay, plot_margin_comparison)
-    paths = []
-    for name, make in zip(COMPARISON_FIGURES, makers):
-        fig = make(results)
-        paths.append(plots.save_figure(fig, out / name))
-        fig.clear()
-    return paths
-
-
 # --- command line ----------------------------------------------------------------------
 
 
@@ -632,8 +546,6 @@ __all__ = [
     "matrix_markdown",
     "run_matrix",
     "parse_controllers",
-    "plot_margin_comparison",
     "run_comparison",
     "run_one",
-    "write_comparison_figures",
 ]

@@ -547,14 +547,8 @@ def finalize(
     report.json with the time this step took."""
     t0 = time.perf_counter()
     from quadguard import io
-    from quadguard.study.sweep.report import (
-        aggregate,
-        classify_rows,
-        markdown,
-        plot_margin_histogram,
-        plot_margin_scatter,
-        plot_worst_runs,
-    )
+    from quadguard.plots.sweep import plot_margin_histogram, plot_margin_scatter, plot_worst_runs
+    from quadguard.study.sweep.report import aggregate, classify_rows, markdown
     from quadguard.study.sweep.store import write_csv, write_parquet
 
     table = store.read_all()
