@@ -21,11 +21,12 @@ from quadguard.study.run import run_and_write
 #: modules that register further subcommands
 SUBCOMMAND_MODULES = ("quadguard.study.compare", "quadguard.scenario.file", "quadguard.study.sweep.runner")
 
+
 def _cmd_run(args) -> int:
-    from quadguard import scenario as scenarios
+    from quadguard.scenario import load
 
     enable_compilation_cache()
-    scenario = scenarios.load(args.scenario, duration=args.duration)
+    scenario = load(args.scenario, duration=args.duration)
     controller = make_controller(args.controller, args.variant)
     _, summ = run_and_write(
         scenario, controller, Path(args.out), figures=not args.no_figures, animate=args.animate, html=args.html

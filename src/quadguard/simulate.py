@@ -33,6 +33,7 @@ import dataclasses
 import os
 import time
 from pathlib import Path
+
 import diffrax
 import equinox as eqx
 import jax

@@ -17,8 +17,6 @@ CONTROLLERS: dict[str, type[AbstractController]] = {
 }
 
 __all__ = [
-    "VARIANTS",
-    "make_controller",
     "CONTROLLERS",
     "AbstractController",
     "CBFQP",
@@ -28,6 +26,8 @@ __all__ = [
     "ControlOutput",
     "PotentialField",
     "PotentialFieldState",
+    "VARIANTS",
+    "make_controller",
 ]
 
 #: the composite-barrier variants by name (``CompositeBarrier.variants()``)
