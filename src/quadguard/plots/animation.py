@@ -29,15 +29,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from quadguard.errors import QuadguardError
-from quadguard.plots.style import COLOURS, DOUBLE_COLUMN, STYLE
+from quadguard.plots.style import COLOURS, DOUBLE_COLUMN, _styled, to_figure_frame
 from quadguard.simulate import SimulationResult
-
-
-def _world(p: np.ndarray) -> np.ndarray:
-    """Paper frame (z down) to the figures' frame (altitude up)."""
-    q = np.array(p, dtype=float, copy=True)
-    q[..., 2] = -q[..., 2]
-    return q
 
 
 def _rotations(Theta: np.ndarray) -> np.ndarray:
@@ -83,6 +76,7 @@ def animate_run_dir(run_dir: str | os.PathLike, path: str | os.PathLike | None =
     return animate_signals(name, t, signals, path or run_dir / "flight.mp4", **options)
 
 
+@_styled
 def animate_signals(
     name: str,
     t: np.ndarray,
@@ -117,7 +111,7 @@ def animate_signals(
     frame_t = np.linspace(t[0], t[-1], n_frames)
     idx = np.clip(np.searchsorted(t, frame_t), 0, t.size - 1)
 
-    p, p_a, p_d = _world(S["p"]), _world(S["p_a"]), _world(S["p_d"])
+    p, p_a, p_d = to_figure_frame(S["p"]), to_figure_frame(S["p_a"]), to_figure_frame(S["p_d"])
     R = _rotations(S["Theta"])
     flip = np.diag([1.0, 1.0, -1.0])
     pts = np.concatenate([p, p_a, p_d])
@@ -214,8 +208,7 @@ def animate_signals(
             ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
         except (ImportError, RuntimeError):
             out = path.with_suffix(".gif")
-    rc = {**STYLE, "animation.ffmpeg_path": ffmpeg} if ffmpeg else dict(STYLE)
-    with matplotlib.rc_context(rc):
+    with matplotlib.rc_context({"animation.ffmpeg_path": ffmpeg} if ffmpeg else {}):
         if ffmpeg:
             writer = FFMpegWriter(fps=fps, codec="libx264", extra_args=["-pix_fmt", "yuv420p"])
         else:

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from quadguard.errors import QuadguardError
-from quadguard.plots.style import COLOURS
+from quadguard.plots.style import COLOURS, to_figure_frame
 
 
-def _require_plotly():
+def require_plotly():
+    """plotly.graph_objects, or a one-line refusal naming the extra to install."""
     try:
         import plotly.graph_objects as go
     except ImportError:
@@ -28,15 +29,10 @@ def _require_plotly():
 def write_html(name: str, t: np.ndarray, S, path: str | os.PathLike, *, frames: int = 120) -> Path:
     """Write ``path`` (.html): the desired path, the flown path, the attacker's path, and
     a slider that places the vehicle, the attacker and its Omega_a ball at each time."""
-    go = _require_plotly()
+    go = require_plotly()
     t = np.asarray(t)
 
-    def w(p):
-        q = np.array(p, dtype=float, copy=True)
-        q[:, 2] = -q[:, 2]
-        return q
-
-    p, p_a, p_d = w(S["p"]), w(S["p_a"]), w(S["p_d"])
+    p, p_a, p_d = to_figure_frame(S["p"]), to_figure_frame(S["p_a"]), to_figure_frame(S["p_d"])
     idx = np.unique(np.linspace(0, t.size - 1, min(frames, t.size)).astype(int))
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)])
@@ -82,4 +78,4 @@ def write_html(name: str, t: np.ndarray, S, path: str | os.PathLike, *, frames: 
     return path
 
 
-__all__ = ["write_html"]
+__all__ = ["require_plotly", "write_html"]

@@ -123,6 +123,13 @@ _CLIP_TRIGGER = 50.0
 _CLIP_KEEP = 10.0
 
 
+def to_figure_frame(p: np.ndarray) -> np.ndarray:
+    """Positions in the figures' frame: x, y, altitude = -z (the paper's z points down)."""
+    q = np.array(p, dtype=float, copy=True)
+    q[..., 2] = -q[..., 2]
+    return q
+
+
 def _styled(fn: Callable) -> Callable:
     """Run ``fn`` under the house style (``rc_context``: nothing global changes)."""
 
@@ -405,4 +412,5 @@ __all__ = [
     "SINGLE_COLUMN",
     "STYLE",
     "stop_reason",
+    "to_figure_frame",
 ]

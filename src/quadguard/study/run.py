@@ -80,9 +80,9 @@ def run_and_write(
     Whatever was computed is written even when the run ends early.
     """
     if html:  # refuse before the run, not after it
-        from quadguard.plots.html import _require_plotly
+        from quadguard.plots.html import require_plotly
 
-        _require_plotly()
+        require_plotly()
     from quadguard import io, metrics
     from quadguard.simulate import simulate
 

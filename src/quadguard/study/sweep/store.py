@@ -191,7 +191,6 @@ class Store:
                 "chunk_size": int(chunk_size),
                 "n_chunks": -(-n // int(chunk_size)),
             }
-            root.mkdir(parents=True, exist_ok=True)
             io.write_json(mpath, manifest)
             store = cls(root, manifest, lock)
         store.chunk_dir.mkdir(parents=True, exist_ok=True)
