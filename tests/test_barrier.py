@@ -154,3 +154,57 @@ def test_admissible_margin_is_negative_when_the_constraints_exclude_each_other()
     )
     room = float(admissible_margin(mission, jnp.asarray(0.0), jnp.zeros(3), r_max=10.0, n=1001))
     assert room == pytest.approx(-2.0, abs=1e-2)
+
+
+def _straight_mission(Omega_H=2.0, Omega_a=1.0):
+    from quadguard.scenario.spec import Mission
+
+    return Mission(
+        p_d=lambda s, d_a: jnp.zeros(3),
+        v_d=lambda s, d_a: jnp.asarray(1.0),
+        Omega_a=lambda s: jnp.asarray(Omega_a),
+        Omega_H=lambda s, d_a: jnp.asarray(Omega_H),
+        psi_d=lambda t: jnp.asarray(0.0),
+        eps=0.05,
+    )
+
+
+def _balance_on_the_x_axis(mission, p_a, lo, hi):
+    """The point (x, 0, 0) in (lo, hi) where the x-component of grad_p V_p vanishes (bisection)."""
+    s = jnp.asarray(0.0)
+    gx = lambda x: float(barrier.barrier_gradients(mission, s, jnp.array([x, 0.0, 0.0]), p_a).G_2[0])
+    assert gx(lo) * gx(hi) < 0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gx(lo) * gx(mid) > 0 else (lo, mid)
+    return jnp.array([0.5 * (lo + hi), 0.0, 0.0])
+
+
+def test_the_composite_barrier_has_a_local_minimum_when_p_d_lies_between_vehicle_and_attacker():
+    """p_d = 0, attacker at (3, 0, 0), vehicle on the far side of p_d (x < 0): the tube's
+    pull towards p_d and the attacker's push cancel at a point where V_p > 0, and there
+    the Hessian of V_p in p is positive definite: a spurious local minimum, where no
+    velocity gives Step 1's decrease. The sideways curvature is |G_e| (1/d_e - 1/d_a)."""
+    mission = _straight_mission()
+    p_a = jnp.array([3.0, 0.0, 0.0])
+    p_star = _balance_on_the_x_axis(mission, p_a, -1.9, -0.1001)
+    cp = barrier.critical_point(mission, jnp.asarray(0.0), p_star, p_a)
+    assert float(cp.balance) < 1e-9 and float(cp.V_p) > 0.1
+    eig = np.asarray(cp.hessian_eigenvalues)
+    assert eig.min() > 0
+    assert float(cp.alignment) == pytest.approx(1.0)
+    # the sideways eigenvalue is |G_e| (1/d_e - 1/d_a)
+    d_e, d_a = float(-p_star[0]), float(3.0 - p_star[0])
+    G_e = float(jnp.linalg.norm(jax.grad(lambda p_: 0.5 * barrier.eta_e(jnp.linalg.norm(p_), 2.0, 0.05) ** 2)(p_star)))
+    assert eig[0] == pytest.approx(G_e * (1 / d_e - 1 / d_a), rel=1e-6)
+
+
+def test_with_the_attacker_behind_the_two_pulls_add_up():
+    """Vehicle between p_d and the attacker (pursuit from behind): the pulls point the
+    same way, so V_p has no critical point on that side and the balance is 1."""
+    mission = _straight_mission()
+    p_a = jnp.array([-3.0, 0.0, 0.0])
+    for x in np.linspace(-1.9, -0.11, 25):
+        cp = barrier.critical_point(mission, jnp.asarray(0.0), jnp.array([x, 0.0, 0.0]), p_a)
+        assert float(cp.balance) == pytest.approx(1.0, abs=1e-12)
+        assert float(cp.alignment) == pytest.approx(-1.0)

@@ -119,4 +119,7 @@ def test_law_as_printed_fails_on_the_paper_scenario():
         diag = s["diagnosis"]
         assert diag is not None and diag["H_p_norm_max"] > 0 and np.isfinite(diag["H_p_norm_max"])
         assert diag["t_H_p_norm_max"] <= r.t[-1]
+        cp = diag["critical_point"]  # the printed law's bounce is not a critical point of V_p
+        assert len(cp["hessian_eigenvalues"]) == 3 and 0 <= cp["balance"] <= 1
+        assert (cp["kind"] is None) == (cp["balance"] >= 0.25)
         assert s["admissible_room"]["first_infeasible_t"] is None

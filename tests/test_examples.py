@@ -125,3 +125,19 @@ def test_zoo_scenario_is_valid_and_feasible(path, capsys):
     capsys.readouterr()
     feas = feasibility(load_scenario(path))
     assert not feas.problems and not feas.warnings
+
+
+@pytest.mark.slow
+def test_lead_figure8_ends_at_a_spurious_minimum_of_the_composite_barrier():
+    """docs/zoo.md: the interceptor parks 2 m ahead of the vehicle, beyond p_d, and the
+    default stops where the tube's pull and the attacker's push cancel; the diagnosis of
+    summary.json names it a local minimum of V_p with V_p > 0 (p_d between the vehicle
+    and the attacker), where no velocity gives Step 1's decrease."""
+    import quadguard as qg
+    from quadguard import metrics
+
+    r = qg.simulate(load_scenario(EXAMPLES / "zoo" / "lead-figure8.toml"), CompositeBarrier())
+    assert not r.ok
+    cp = metrics.summary(r)["diagnosis"]["critical_point"]
+    assert cp["kind"] == "local minimum", cp
+    assert cp["balance"] < 0.1 and cp["alignment"] > 0.99 and cp["V_p"] > 1.0

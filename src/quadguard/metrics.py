@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from quadguard.control.barrier import admissible_margin
+from quadguard.control.barrier import admissible_margin, critical_point
 from quadguard.simulate import MARGIN_NAMES, MARGIN_TEXT, SimulationResult
 
 
@@ -104,6 +104,12 @@ def diagnosis(result: SimulationResult) -> dict[str, Any] | None:
       Jacobian of the stabilising function before the thrust turned over, and the barrier
       gradient at that sample; a large H_p with a small G_2 marks a critical point of V_p
       (docs/zoo.md);
+    * ``critical_point``: at that sample, :func:`quadguard.control.barrier.critical_point`:
+      ``V_p``, ``balance`` (how far the tracking and safety pulls cancel, 0 = exactly),
+      the Hessian's eigenvalues, ``alignment`` (cos of the angle between p_d - p and
+      p_a - p) and ``kind``: ``"local minimum"`` (all eigenvalues positive, the pulls
+      cancelling, Step 1's decrease out of reach of any velocity), ``"saddle"``, or
+      ``None`` where the pulls do not cancel (``balance`` >= 0.25);
     * ``admissible_room_at_end``: the room the constraints left at the last saved time.
     """
     if result.status == "completed":
@@ -127,7 +133,27 @@ def diagnosis(result: SimulationResult) -> dict[str, Any] | None:
         out["H_p_norm_max"] = _f(Hp[i])
         out["t_H_p_norm_max"] = float(t[i])
         out["G_2_norm_there"] = _f(S["ctrl_G_2_norm"][i])
+        out["critical_point"] = _critical_point_at(result, i)
     return out
+
+
+def _critical_point_at(result: SimulationResult, i: int) -> dict[str, Any]:
+    import jax.numpy as jnp
+
+    S = result.signals
+    cp = critical_point(result.scenario.mission, jnp.asarray(S["s"][i]), jnp.asarray(S["p"][i]), jnp.asarray(S["p_a"][i]))
+    eig = [float(x) for x in np.asarray(cp.hessian_eigenvalues)]
+    balance = float(cp.balance)
+    kind = None
+    if balance < 0.25:
+        kind = "local minimum" if min(eig) > 0 else "saddle"
+    return {
+        "V_p": _f(cp.V_p),
+        "balance": _f(balance),
+        "hessian_eigenvalues": [_f(x) for x in eig],
+        "alignment": _f(cp.alignment),
+        "kind": kind,
+    }
 
 
 def _finite_all(signals: dict[str, np.ndarray]) -> bool:

@@ -89,6 +89,49 @@ def barrier_gradients(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Barrie
     return BarrierGradients(V_p=V_p, g_s=g_s, G_2=G_2, G_1=-minus_G_1)
 
 
+class CriticalPoint(NamedTuple):
+    """How close ``p`` is to a critical point of ``V_p(s, ., p_a)``, and of which kind."""
+
+    V_p: Scalar
+    G_2_norm: Scalar  # |grad_p V_p|
+    balance: Scalar  # |G_e + G_a| / (|G_e| + |G_a|): 1 no cancellation, 0 the two pulls cancel
+    hessian_eigenvalues: Float[Array, "3"]  # of grad_p^2 V_p, ascending
+    alignment: Scalar  # cos of the angle between p_d - p and p_a - p
+
+
+def critical_point(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> CriticalPoint:
+    """The character of ``p`` as a point of ``V_p(s, ., p_a)`` (docs/zoo.md).
+
+    ``G_e = grad_p eta_e^2/2`` pulls towards the tube, ``G_a = grad_p eta_a^2/2`` away
+    from the attacker; where they cancel (``balance`` near 0) Step 1 cannot be met by
+    any velocity, since ``V_p' = g_s sdot - G_1^T pdot_a`` there whatever ``pdot`` is.
+    When ``p_d`` lies between the vehicle and the attacker (``alignment`` near 1) such a
+    point is a local *minimum* of ``V_p`` in ``p`` with ``V_p > 0``: moving sideways by
+    ``h`` changes ``V_p`` by ``|G_e| (1/d_e - 1/d_a) h^2 / 2 > 0`` for ``d_e < d_a``.
+    """
+    eps = mission.eps
+
+    def halves(p_):
+        geo = geometry(mission, s, p_, p_a)
+        return jnp.stack(
+            [0.5 * eta_e(geo.d_e, geo.Omega_H, eps) ** 2, 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2]
+        )
+
+    V = halves(p)
+    G_e, G_a = jax.jacfwd(halves)(p)
+    H = jax.hessian(lambda p_: jnp.sum(halves(p_)))(p)
+    G_2 = G_e + G_a
+    geo = geometry(mission, s, p, p_a)
+    to_pd, to_pa = geo.p_d - p, p_a - p
+    return CriticalPoint(
+        V_p=jnp.sum(V),
+        G_2_norm=jnp.linalg.norm(G_2),
+        balance=jnp.linalg.norm(G_2) / (jnp.linalg.norm(G_e) + jnp.linalg.norm(G_a)),
+        hessian_eigenvalues=jnp.linalg.eigvalsh(H),
+        alignment=to_pd @ to_pa / (jnp.linalg.norm(to_pd) * jnp.linalg.norm(to_pa)),
+    )
+
+
 def margins(geo: Geometry, eps: Scalar) -> dict[str, Scalar]:
     """Signed constraint margins; all positive inside the admissible set.
 

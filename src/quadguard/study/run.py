@@ -62,6 +62,17 @@ def print_summary_table(summary: dict, console=None) -> None:
                     else ""
                 )
             )
+        cp = diag.get("critical_point") or {}
+        if cp.get("kind") == "local minimum":
+            console.print(
+                f"there the vehicle sat near a local minimum of V_p with V_p = {cp['V_p']:.3g} > 0 "
+                f"(the tracking and safety pulls cancel to {cp['balance']:.2f}; cos(p_d - p, p_a - p) = "
+                f"{cp['alignment']:.2f}): no velocity gives the decrease Step 1 asks for (docs/zoo.md)"
+            )
+        elif cp.get("kind") == "saddle":
+            console.print(
+                f"there the vehicle sat near a saddle of V_p (the pulls cancel to {cp['balance']:.2f}; docs/zoo.md)"
+            )
         if room["first_infeasible_t"] is not None:
             console.print(
                 f"[bold red]the scenario left no admissible position[/] from t = {room['first_infeasible_t']:.2f} s "
