@@ -66,10 +66,16 @@ def eta_a(d_a: Scalar, Omega_a: Scalar) -> Scalar:
     return 1.0 / (d_a - Omega_a)
 
 
+def barrier_terms(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Float[Array, "2"]:
+    """The two terms of eq (15), ``(eta_e^2/2, eta_a^2/2)``: tracking, then safety."""
+    geo = geometry(mission, s, p, p_a)
+    return jnp.stack([0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2, 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2])
+
+
 def composite_barrier(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Scalar:
     """V_p(s, p, p_a) of eq (15)."""
-    geo = geometry(mission, s, p, p_a)
-    return 0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2 + 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2
+    V_e, V_a = barrier_terms(mission, s, p, p_a)
+    return V_e + V_a
 
 
 class BarrierGradients(NamedTuple):
@@ -109,22 +115,12 @@ def critical_point(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> CriticalP
     point is a local *minimum* of ``V_p`` in ``p`` with ``V_p > 0``: moving sideways by
     ``h`` changes ``V_p`` by ``|G_e| (1/d_e - 1/d_a) h^2 / 2 > 0`` for ``d_e < d_a``.
     """
-    eps = mission.eps
-
-    def halves(p_):
-        geo = geometry(mission, s, p_, p_a)
-        return jnp.stack(
-            [0.5 * eta_e(geo.d_e, geo.Omega_H, eps) ** 2, 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2]
-        )
-
-    V = halves(p)
-    G_e, G_a = jax.jacfwd(halves)(p)
-    H = jax.hessian(lambda p_: jnp.sum(halves(p_)))(p)
+    G_e, G_a = jax.jacfwd(barrier_terms, argnums=2)(mission, s, p, p_a)
+    H = jax.hessian(composite_barrier, argnums=2)(mission, s, p, p_a)
     G_2 = G_e + G_a
-    geo = geometry(mission, s, p, p_a)
-    to_pd, to_pa = geo.p_d - p, p_a - p
+    to_pd, to_pa = mission.p_d(s, jnp.linalg.norm(p - p_a)) - p, p_a - p
     return CriticalPoint(
-        V_p=jnp.sum(V),
+        V_p=composite_barrier(mission, s, p, p_a),
         G_2_norm=jnp.linalg.norm(G_2),
         balance=jnp.linalg.norm(G_2) / (jnp.linalg.norm(G_e) + jnp.linalg.norm(G_a)),
         hessian_eigenvalues=jnp.linalg.eigvalsh(H),
