@@ -90,9 +90,8 @@ def random_state(seed, controller):
 
 def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None):
     sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo)
-    d_a = jnp.linalg.norm(p - p_a)
     z_v = v - sf.alpha_v
-    z_s = sdot - KN.mission.v_d(s, d_a)
+    z_s = sdot - sf.sigma  # sigma = v_d(s, d_a) as printed; D7's path-speed reference
     return controller.k_p(KN) * sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
 
 
@@ -110,31 +109,39 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     _, lhs = jax.jvp(lambda *a: lyapunov_sum(ctrl, *a), primals, tangents)
 
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
-    E_a = plant.p - p_a
-    d_a = jnp.linalg.norm(E_a)
-    v_d, (_, vd_da) = jax.value_and_grad(KN.mission.v_d, argnums=(0, 1))(st.s, d_a)
-    H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo).alpha_v)(p_a)
+    ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo)  # noqa: E731
+    H_a = -jax.jacfwd(lambda q: ref(q).alpha_v)(p_a)
+    sig_pa = jax.jacfwd(lambda q: ref(q).sigma)(p_a)  # = -v_d,da e_a as printed
     z_v = plant.v - sf.alpha_v
-    z_s = st.sdot - v_d
-    Delta = pa_dot - ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
+    z_s = st.sdot - sf.sigma
+    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
+    Delta = pa_dot - va_hat
     k_p = ctrl.k_p(KN)
-    c = k_p * sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
+    c = k_p * sf.G_1 - H_a.T @ z_v + z_s * sig_pa
     w = H_a.T @ z_v
     rhs = (
         -k_p * (GAINS.K_e * sf.eta_e**2 + GAINS.K_a * sf.eta_a**2)
         - GAINS.K_v * z_v @ z_v
         - GAINS.K_s * z_s**2
         - st.delta_hat
-        * (k_p * robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain((z_s * vd_da) ** 2, EPS_R))
+        * (k_p * robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain(z_s**2 * sig_pa @ sig_pa, EPS_R))
         - st.mu_m_hat * robust_gain(z_v @ z_v, EPS_R)
         + z_v @ N1 / M_MASS
         - Delta @ c
     )
-    if ctrl.regularisation > 0 or ctrl.feedforward:
-        a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d * (1.0 if ctrl.feedforward else 0.0)
-        lam2 = ctrl.regularisation**2
-        rhs = rhs + k_p * lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
+    # Step 1's residual: what the stabilising function leaves of the demanded decrease
+    # (zero as printed; the lambda^2 term of D1, checked on its own below; D7's bound)
+    rhs = rhs + k_p * step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat)
     return lhs, rhs
+
+
+def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat):
+    """R = V_p' + K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|) along sdot = sigma,
+    pdot = alpha_v, pdot_a = vhat_a."""
+    _, Vp_dot = jax.jvp(
+        lambda s_, p_, q: barrier.composite_barrier(KN.mission, s_, p_, q), (s, p, p_a), (sf.sigma, sf.alpha_v, va_hat)
+    )
+    return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * sf.eta_a**2 + delta_hat * robust_gain(sf.G_1 @ sf.G_1, EPS_R)
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
@@ -147,7 +154,10 @@ def test_step1_step2_timing_law_identity(variant, seed):
     assert abs(float(lhs - rhs)) / scale < 1e-9, (float(lhs), float(rhs))
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+COMPOSITE = [name for name, c in VARIANTS.items() if c.step1 == "composite"]
+
+
+@pytest.mark.parametrize("variant", COMPOSITE)
 @pytest.mark.parametrize("seed", range(5))
 def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
     """With pdot = alpha_v, sdot = v_d and the attacker moving as the network predicts,
@@ -171,6 +181,79 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
         lam2 = ctrl.regularisation**2
         expected = expected + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
     assert float(Vp_dot) == pytest.approx(float(expected), rel=1e-9, abs=1e-11)
+
+
+def _rho(gamma, K, c):
+    """max over eta of (gamma + K) eta^2 - gamma |eta|^3 / c = 4 c^2 (gamma + K)^3 / (27 gamma^2)."""
+    return 4.0 * c**2 * (gamma + K) ** 3 / (27.0 * gamma**2)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed):
+    """D7: along sdot = sigma, pdot = alpha_v, pdot_a = vhat_a, the safety barrier obeys
+    its row exactly as an inequality, d/dt(eta_a^2/2) <= gamma_a eta_a^2 (1 - |eta_a|/c_a)
+    - deltahat r(|G_1,a|), the tracking barrier its own up to the reported slack, and the
+    sum leaves Step 1 a residual R <= rho_e + rho_a + 2 eps_r deltahat + slack |row_e|,
+    so that k_p V_p' <= -k_p (K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|)) + k_p rho':
+    the form V' <= -kappa V + rho of Theorem 5.1."""
+    ctrl = VARIANTS["per-barrier"]
+    plant, p_a, st, _, _ = random_state(300 + seed, ctrl)
+    vo = st.observer.v_a_hat
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
+    _, (Ve_dot, Va_dot) = jax.jvp(
+        lambda s_, p_, q: barrier.barrier_terms(KN.mission, s_, p_, q), (st.s, plant.p, p_a), (sf.sigma, sf.alpha_v, va_hat)
+    )
+    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a)
+    (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
+    r_e, r_a = (float(robust_gain(G1[i] @ G1[i], EPS_R)) for i in range(2))
+    eta_e, eta_a, dh = float(sf.eta_e), float(sf.eta_a), float(st.delta_hat)
+    assert float(Va_dot) <= g_a * eta_a**2 * (1 - abs(eta_a) / c_a) - dh * r_a + 1e-10
+    grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
+    w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a)) ** 2) + EPS_R**2)
+    row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + (grad_e[0][0] / w) ** 2 + EPS_R**2))
+    slack = float(sf.slack) * row_e
+    assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - dh * r_e + slack + 1e-10
+    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat))
+    bound = _rho(g_e, GAINS.K_e, c_e) + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * dh + slack
+    assert R <= bound + 1e-10, (R, bound)
+
+
+def test_per_barrier_gives_up_the_tube_not_safety_when_the_two_conflict():
+    """p_d between the vehicle and the attacker, the vehicle 5 cm inside Omega_H and
+    0.3 m outside Omega_a, the attacker closing at 3 m/s: backing away leaves the tube,
+    staying lets the attacker in. The safety row binds and holds with equality; the
+    tracking row is what yields (slack > 0)."""
+    ctrl = VARIANTS["per-barrier"]
+    mission = KN.mission
+    s = jnp.asarray(10.0)
+    tangent = jax.jacfwd(mission.p_d, argnums=0)(s, jnp.asarray(3.0))
+    u = jnp.cross(tangent, jnp.array([0.0, 0.0, 1.0]))
+    u = u / jnp.linalg.norm(u)  # across the path
+    h = float(mission.Omega_a(s)) + 0.3
+    d_a = jnp.asarray(3.0)
+    for _ in range(50):  # make p_d(s, d_a), Omega_H(s, d_a) and d_a consistent
+        p_d = mission.p_d(s, d_a)
+        r = mission.Omega_H(s, d_a) - 0.05
+        p = p_d - r * u
+        p_a = p + h * u
+        d_a = jnp.linalg.norm(p - p_a)
+    n = SC.design.rbf.n
+    st = CompositeBarrierState(
+        s=s, sdot=jnp.asarray(1.0), W_hat=jnp.zeros((n, 3)), delta_hat=jnp.asarray(0.0),
+        mu_m_hat=jnp.asarray(0.0), attitude=_attitude_init(ctrl),
+        observer=ObserverState(p_a_hat=p_a, v_a_hat=-3.0 * u, a_a_hat=jnp.zeros(3)),
+    )
+    vo = st.observer.v_a_hat
+    sf = ctrl.stabilising_function(KN, st.s, p, p_a, st.W_hat, st.delta_hat, vo)
+    _, (_, Va_dot) = jax.jvp(
+        lambda s_, p_, q: barrier.barrier_terms(mission, s_, p_, q), (s, p, p_a), (sf.sigma, sf.alpha_v, vo)
+    )
+    g_a, c_a = ctrl.growth[1], ctrl.ceiling[1]
+    eta_a = float(sf.eta_a)
+    assert float(Va_dot) == pytest.approx(g_a * eta_a**2 * (1 - eta_a / c_a), rel=1e-8)
+    assert float(sf.slack) > 0.1, float(sf.slack)
+    assert float(sf.alpha_v @ u) < -1.0  # it backs away from the closing attacker
 
 
 def test_matrix_form_equals_kronecker_form_of_the_network_term():

@@ -53,7 +53,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from quadguard.control.attitude import AttitudeLoop, AttitudeState, robust_gain
-from quadguard.control.barrier import barrier_gradients, eta_a, eta_e, geometry
+from quadguard.control.barrier import barrier_gradients, barrier_terms, eta_a, eta_e, geometry
 from quadguard.control.base import (
     AbstractController,
     ControlOutput,
@@ -61,6 +61,7 @@ from quadguard.control.base import (
     start_command_filter,
 )
 from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.control.qp import project_rows
 from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
@@ -82,6 +83,7 @@ class CompositeBarrierState(eqx.Module):
 
 class StabilisingFunction(NamedTuple):
     alpha_v: Vec3
+    sigma: Scalar  # the path-speed reference sdot tracks: v_d(s, d_a), or D7's QP choice
     eta_e: Scalar
     eta_a: Scalar
     V_p: Scalar
@@ -89,6 +91,7 @@ class StabilisingFunction(NamedTuple):
     G_1: Vec3
     G_2: Vec3
     N: Scalar  # the bracket of (18): the decrease of V_p demanded
+    slack: Scalar = jnp.zeros(())  # D7: how far the tracking row is given up to safety (m/s)
 
 
 class CompositeBarrier(AbstractController):
@@ -103,6 +106,16 @@ class CompositeBarrier(AbstractController):
         attacker_velocity: ``"rbf"``, the network estimate ``What^T B_a`` of the
             paper, or ``"observer"`` (D6), the estimate of :class:`AttackerObserver`
             from the measured attacker position.
+        step1: ``"composite"``, Step 1 as printed: one decrease condition on V_p, solved
+            by (18) or D1; or ``"rows"`` (D7): one condition per barrier, solved as a QP.
+        growth: ``(gamma_e, gamma_a)`` of D7, 1/s: the rate at which each barrier may grow
+            below its ceiling.
+        ceiling: ``(c_e, c_a)`` of D7: above ``|eta_i| = c_i`` the barrier must fall
+            (``c_a = 1/h_min``, the reserve kept from Omega_a, 1/m).
+        tracking_softness: D7's weight of the tracking row's slack, against a m/s of
+            velocity; the safety row is hard.
+        yield_path_speed: D7's QP also chooses the path-speed reference sigma (else
+            sigma = v_d).
         observer: the attacker observer used with ``attacker_velocity="observer"``.
         attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
@@ -111,6 +124,11 @@ class CompositeBarrier(AbstractController):
     feedforward: bool = eqx.field(static=True, default=True)
     barrier_weight: float | None = eqx.field(static=True, default=None)
     attacker_velocity: Literal["rbf", "observer"] = eqx.field(static=True, default="rbf")
+    step1: Literal["composite", "rows"] = eqx.field(static=True, default="composite")
+    growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
+    ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
+    tracking_softness: float = eqx.field(static=True, default=1.0)
+    yield_path_speed: bool = eqx.field(static=True, default=True)
     observer: AttackerObserver = AttackerObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
@@ -144,6 +162,7 @@ class CompositeBarrier(AbstractController):
         return {
             "default": cls(),
             "observer": cls(attacker_velocity="observer"),
+            "per-barrier": cls(step1="rows", attacker_velocity="observer"),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }
@@ -208,10 +227,63 @@ class CompositeBarrier(AbstractController):
             a0 = jax.jacfwd(mission.p_d, argnums=0)(s, geo.d_a) * v_d
         else:
             a0 = jnp.zeros(3)
-        alpha_v = a0 + bg.G_2 * (N - bg.G_2 @ a0) / (G2_sq + self.regularisation**2)
+        lam2 = self.regularisation**2
+        if self.step1 == "composite":
+            alpha_v = a0 + bg.G_2 * (N - bg.G_2 @ a0) / (G2_sq + lam2)
+            sigma, slack = v_d, jnp.zeros(())
+        else:
+            alpha_v, sigma, slack = self._rows(knowledge, s, p, p_a, geo.d_a, v_d, va_hat, delta_hat, e_e, e_a, a0)
         return StabilisingFunction(
-            alpha_v=alpha_v, eta_e=e_e, eta_a=e_a, V_p=bg.V_p, g_s=bg.g_s, G_1=bg.G_1, G_2=bg.G_2, N=N
+            alpha_v=alpha_v,
+            sigma=sigma,
+            eta_e=e_e,
+            eta_a=e_a,
+            V_p=bg.V_p,
+            g_s=bg.g_s,
+            G_1=bg.G_1,
+            G_2=bg.G_2,
+            N=N,
+            slack=slack,
         )
+
+    def _rows(self, knowledge, s, p, p_a, d_a, v_d, va_hat, delta_hat, e_e, e_a, a0):
+        """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
+
+            min  |alpha - alpha_e|^2 + w^2 (sigma - v_d)^2 + delta^2
+            s.t. G_2,e^T alpha + g_s,e sigma <= b_e + delta |(G_2,e, g_s,e / w)|   (tube, soft)
+                 G_2,a^T alpha + g_s,a sigma <= b_a                              (safety, hard)
+            b_i = gamma_i eta_i^2 (1 - |eta_i| / c_i) + G_1,i^T vhat_a - deltahat r(|G_1,i|)
+
+        with (g_s,i, G_2,i, -G_1,i) the gradients of eta_i^2/2, alpha_e the D1 law on the
+        tracking barrier alone and w = |dp_d/ds|, so that sigma is weighed in m/s.
+        Returns (alpha_v, sigma, delta)."""
+        mission, design = knowledge.mission, knowledge.design
+        gains, eps_r = design.position, design.eps_r
+        J_s, J_p, J_pa = jax.jacfwd(barrier_terms, argnums=(1, 2, 3))(mission, s, p, p_a)
+        G_1 = -J_pa  # rows: tracking, safety
+        K = jnp.stack([jnp.asarray(gains.K_e), jnp.asarray(gains.K_a)])
+        eta = jnp.stack([e_e, e_a])
+        gamma = jnp.asarray(self.growth, dtype=jnp.float64)
+        c = jnp.asarray(self.ceiling, dtype=jnp.float64)
+        comp = G_1 @ va_hat - delta_hat * robust_gain(jnp.sum(G_1**2, axis=1), eps_r)
+        G_e = J_p[0]
+        alpha_e = a0 + G_e * (-K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0] - G_e @ a0) / (
+            G_e @ G_e + self.regularisation**2
+        )
+        allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
+        if self.yield_path_speed:
+            # the decision is (alpha_v, w sigma), w = |dp_d/ds|: the path speed in m/s
+            w = jnp.sqrt(jnp.sum(jax.jacfwd(mission.p_d, argnums=0)(s, d_a) ** 2) + eps_r**2)
+            rows = jnp.concatenate([J_p, (J_s / w)[:, None]], axis=1)
+            x0 = jnp.concatenate([alpha_e, (w * v_d)[None]])
+        else:
+            rows, x0, allowed = J_p, alpha_e, allowed - J_s * v_d
+        scale = jnp.sqrt(jnp.sum(rows**2, axis=1) + eps_r**2)
+        sol = project_rows(
+            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf])
+        )
+        sigma = sol.x[3] / w if self.yield_path_speed else v_d
+        return sol.x[:3], sigma, sol.slack[0]
 
     # --- interface ----------------------------------------------------------------
 
@@ -247,27 +319,27 @@ class CompositeBarrier(AbstractController):
         observing = self.attacker_velocity == "observer"
         v_obs = state.observer.v_a_hat if observing else None
 
-        def alpha_fn(s_, p_, pa_, W_, dh_, vo_):
+        def ref_fn(s_, p_, pa_, W_, dh_, vo_):
             sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_)
-            return sf.alpha_v, sf
+            return (sf.alpha_v, sf.sigma), sf
 
-        # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v.
-        (h_s, H_p, dalpha_dpa), sf = jax.jacfwd(alpha_fn, argnums=(0, 1, 2), has_aux=True)(
-            s, p, p_a, W_hat, delta_hat, v_obs
-        )
+        # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v; the same of
+        # the path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a).
+        ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
+            ref_fn, argnums=(0, 1, 2), has_aux=True
+        )(s, p, p_a, W_hat, delta_hat, v_obs)
         H_a = -dalpha_dpa
-        alpha_v = sf.alpha_v
+        alpha_v, sigma = sf.alpha_v, sf.sigma
 
         E_a = p - p_a
-        d_a = jnp.linalg.norm(E_a)
-        e_a = E_a / d_a
-        v_d, (dvd_ds, dvd_dda) = jax.value_and_grad(mission.v_d, argnums=(0, 1))(s, d_a)
         B_a = design.rbf.basis(E_a)
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
 
         z_v = v - alpha_v
-        z_s = sdot - v_d
+        z_s = sdot - sigma
         Ha_T_zv = H_a.T @ z_v
+        zs_sig_pa = z_s * sig_pa  # the coefficient of the attacker-velocity error in V_s'
+        v_d = mission.v_d(s, jnp.linalg.norm(E_a))
 
         # Adaptive laws (29)-(31)
         delta_dot = (
@@ -275,11 +347,11 @@ class CompositeBarrier(AbstractController):
             * (
                 k_p * robust_gain(sf.G_1 @ sf.G_1, eps_r)
                 + robust_gain(Ha_T_zv @ Ha_T_zv, eps_r)
-                + robust_gain((z_s * dvd_dda) ** 2, eps_r)
+                + robust_gain(zs_sig_pa @ zs_sig_pa, eps_r)
             )
             - gains.sigma_delta_a * delta_hat
         )
-        c = k_p * sf.G_1 - Ha_T_zv - z_s * dvd_dda * e_a
+        c = k_p * sf.G_1 - Ha_T_zv + zs_sig_pa
         if observing:  # the network is not used: its weights stay where they are
             W_dot = jnp.zeros_like(W_hat)
             obs_dot = self.observer(p_a, state.observer)
@@ -289,9 +361,9 @@ class CompositeBarrier(AbstractController):
         mu_m_dot = gains.n_mu_m * robust_gain(z_v @ z_v, eps_r) - gains.sigma_mu_m * state.mu_m_hat
 
         # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat' (+ the observer's
-        # (d alpha_v/d vhat_a) vhat_a' under D6), exactly.
-        _, dalpha_estimates = jax.jvp(
-            lambda W_, dh_, vo_: alpha_fn(s, p, p_a, W_, dh_, vo_)[0],
+        # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
+        _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
+            lambda W_, dh_, vo_: ref_fn(s, p, p_a, W_, dh_, vo_)[0],
             (W_hat, delta_hat, v_obs),
             (W_dot, delta_dot, obs_dot.v_a_hat if observing else None),
         )
@@ -301,7 +373,7 @@ class CompositeBarrier(AbstractController):
             gains.K_v * z_v
             + k_p * sf.G_2
             + g * E_Z
-            - h_s * v_d
+            - h_s * sigma
             - H_p @ v
             - dalpha_estimates
             + H_a @ va_hat
@@ -310,15 +382,16 @@ class CompositeBarrier(AbstractController):
         )
         u = m * u_bar
 
-        # Timing law (27)
+        # Timing law (27), on sigma (= v_d as printed)
         sddot = (
             -gains.K_s * z_s
-            + dvd_ds * sdot
-            + dvd_dda * (e_a @ v)
+            + sig_s * sdot
+            + sig_p @ v
             - k_p * sf.g_s
             + z_v @ h_s
-            - dvd_dda * (e_a @ va_hat)
-            - delta_hat * z_s * dvd_dda**2 / jnp.sqrt((z_s * dvd_dda) ** 2 + eps_r**2)
+            + sig_pa @ va_hat
+            + dsigma_estimates
+            - delta_hat * z_s * (sig_pa @ sig_pa) / jnp.sqrt(zs_sig_pa @ zs_sig_pa + eps_r**2)
         )
 
         # Steps 3-4: attitude extraction and attitude loop
@@ -344,6 +417,8 @@ class CompositeBarrier(AbstractController):
             "alpha_v_norm": jnp.linalg.norm(alpha_v),
             "z_v_norm": jnp.linalg.norm(z_v),
             "z_s": z_s,
+            "sigma": sigma,
+            "tracking_slack": sf.slack,
             "delta_hat": delta_hat,
             "mu_m_hat": state.mu_m_hat,
             "va_hat": va_hat,
