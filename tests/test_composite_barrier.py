@@ -16,6 +16,8 @@ functions along the state's actual velocity, so the identity checks h_s, H_p, H_
 (d alpha_v / d What) What', the control law (24) and the timing law (27) at once.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -188,15 +190,16 @@ def _rho(gamma, K, c):
     return 4.0 * c**2 * (gamma + K) ** 3 / (27.0 * gamma**2)
 
 
-@pytest.mark.parametrize("seed", range(8))
-def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed):
+@pytest.mark.parametrize("yield_path_speed", [False, True])
+@pytest.mark.parametrize("seed", range(6))
+def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_path_speed):
     """D7: along sdot = sigma, pdot = alpha_v, pdot_a = vhat_a, the safety barrier obeys
     its row exactly as an inequality, d/dt(eta_a^2/2) <= gamma_a eta_a^2 (1 - |eta_a|/c_a)
     - deltahat r(|G_1,a|), the tracking barrier its own up to the reported slack, and the
     sum leaves Step 1 a residual R <= rho_e + rho_a + 2 eps_r deltahat + slack |row_e|,
     so that k_p V_p' <= -k_p (K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|)) + k_p rho':
     the form V' <= -kappa V + rho of Theorem 5.1."""
-    ctrl = VARIANTS["per-barrier"]
+    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed)
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl)
     vo = st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
@@ -211,7 +214,8 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed):
     assert float(Va_dot) <= g_a * eta_a**2 * (1 - abs(eta_a) / c_a) - dh * r_a + 1e-10
     grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
     w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a)) ** 2) + EPS_R**2)
-    row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + (grad_e[0][0] / w) ** 2 + EPS_R**2))
+    g_s_col = (grad_e[0][0] / w) ** 2 if yield_path_speed else 0.0
+    row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + g_s_col + EPS_R**2))
     slack = float(sf.slack) * row_e
     assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - dh * r_e + slack + 1e-10
     R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat))
@@ -224,7 +228,7 @@ def test_per_barrier_gives_up_the_tube_not_safety_when_the_two_conflict():
     0.3 m outside Omega_a, the attacker closing at 3 m/s: backing away leaves the tube,
     staying lets the attacker in. The safety row binds and holds with equality; the
     tracking row is what yields (slack > 0)."""
-    ctrl = VARIANTS["per-barrier"]
+    ctrl = VARIANTS["default"]
     mission = KN.mission
     s = jnp.asarray(10.0)
     tangent = jax.jacfwd(mission.p_d, argnums=0)(s, jnp.asarray(3.0))
@@ -267,7 +271,7 @@ def test_matrix_form_equals_kronecker_form_of_the_network_term():
     assert not np.isclose(G1 @ W.T @ B, np.kron(G1, B) @ vecWT)
 
 
-@pytest.mark.parametrize("variant", ["default", "regularised"])
+@pytest.mark.parametrize("variant", ["weighted", "regularised"])  # the variants that learn What
 def test_adaptive_weight_law_is_eq30_in_matrix_form(variant):
     """What' = -n_wa B_a c^T - sigma_wa What with c = k_p G_1 - H_a^T z_v - z_s v_d,da e_a
     (k_p = 1 as printed; D4 weights the G_1 term)."""

@@ -130,13 +130,14 @@ def test_zoo_scenario_is_valid_and_feasible(path, capsys):
 @pytest.mark.slow
 def test_lead_figure8_ends_at_a_spurious_minimum_of_the_composite_barrier():
     """docs/zoo.md: the interceptor parks 2 m ahead of the vehicle, beyond p_d, and the
-    default stops where the tube's pull and the attacker's push cancel; the diagnosis of
-    summary.json names it a local minimum of V_p with V_p > 0 (p_d between the vehicle
-    and the attacker), where no velocity gives Step 1's decrease."""
+    composite Step 1 of quadguard 0.2's default (D1-D5) stops where the tube's pull and
+    the attacker's push cancel; the diagnosis of summary.json names it a local minimum
+    of V_p with V_p > 0 (p_d between the vehicle and the attacker), where no velocity
+    gives Step 1's decrease."""
     import quadguard as qg
     from quadguard import metrics
 
-    r = qg.simulate(load_scenario(EXAMPLES / "zoo" / "lead-figure8.toml"), CompositeBarrier())
+    r = qg.simulate(load_scenario(EXAMPLES / "zoo" / "lead-figure8.toml"), CompositeBarrier.weighted())
     assert not r.ok
     cp = metrics.summary(r)["diagnosis"]["critical_point"]
     assert cp["kind"] == "local minimum", cp

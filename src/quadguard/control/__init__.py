@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 #: the composite-barrier variants by name (``CompositeBarrier.variants()``)
-VARIANTS = ("default", "observer", "per-barrier", "regularised", "printed")
+VARIANTS = ("default", "weighted", "observer", "regularised", "printed")
 
 
 def make_controller(name: str, variant: str = "default"):

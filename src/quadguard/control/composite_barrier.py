@@ -35,12 +35,18 @@ Variants (docs/deviations.md argues each):
   stabilising function with path feed-forward,
   ``alpha_v = a0 + G_2 (N - G_2^T a0) / (G_2^T G_2 + lambda^2)``, ``a0 = (dp_d/ds) v_d``;
   D2, a command filter on Theta_d; D3, the projection of rhohat_J.
-* ``CompositeBarrier()`` (default) - D1-D3 plus D4, the weighted Lyapunov function
-  ``V = k_p V_p + V_v + V_s`` with ``k_p = K_v K_e eps^2`` (the cross terms ``G_2`` of
-  (24), ``g_s`` of (27) and ``G_1`` of (29)-(30) carry k_p), and D5, integral action
-  in the attitude loop.
-* ``CompositeBarrier(attacker_velocity="observer")`` - the default with D6: the attacker
-  velocity from a position observer in place of the RBF network (a study variant).
+* ``CompositeBarrier.weighted()`` - quadguard 0.2's default: D1-D3 plus D4, the weighted
+  Lyapunov function ``V = k_p V_p + V_v + V_s`` with ``k_p = K_v K_e eps^2`` (the cross
+  terms ``G_2`` of (24), ``g_s`` of (27) and ``G_1`` of (29)-(30) carry k_p), and D5,
+  integral action in the attitude loop.
+* ``CompositeBarrier(step1="composite")`` (``observer``) - D1-D5 with D6: the attacker
+  velocity from a position observer in place of the RBF network.
+* ``CompositeBarrier()`` (default) - D1-D6 with D7: Step 1 as one decrease condition per
+  barrier instead of one on their sum, solved as a QP over ``(alpha_v, sigma)`` whose
+  safety row is hard and whose tracking row yields to it; sigma, the path-speed
+  reference, replaces v_d in ``z_s`` and (27) (with ``v_d,s``, ``v_d,da e_a`` read as
+  the partials of sigma, exactly as above). Signal ``tracking_slack`` says when and by
+  how much the tube was given up to safety.
 """
 
 from __future__ import annotations
@@ -123,12 +129,12 @@ class CompositeBarrier(AbstractController):
     regularisation: float = eqx.field(static=True, default=1.0)
     feedforward: bool = eqx.field(static=True, default=True)
     barrier_weight: float | None = eqx.field(static=True, default=None)
-    attacker_velocity: Literal["rbf", "observer"] = eqx.field(static=True, default="rbf")
-    step1: Literal["composite", "rows"] = eqx.field(static=True, default="composite")
+    attacker_velocity: Literal["rbf", "observer"] = eqx.field(static=True, default="observer")
+    step1: Literal["composite", "rows"] = eqx.field(static=True, default="rows")
     growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
-    yield_path_speed: bool = eqx.field(static=True, default=True)
+    yield_path_speed: bool = eqx.field(static=True, default=False)
     observer: AttackerObserver = AttackerObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
@@ -148,21 +154,28 @@ class CompositeBarrier(AbstractController):
             regularisation=0.0,
             feedforward=False,
             barrier_weight=1.0,
+            attacker_velocity="rbf",
+            step1="composite",
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
     @classmethod
     def regularised(cls) -> CompositeBarrier:
         """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
-        return cls(barrier_weight=1.0, attitude=AttitudeLoop())
+        return cls(barrier_weight=1.0, attacker_velocity="rbf", step1="composite", attitude=AttitudeLoop())
+
+    @classmethod
+    def weighted(cls) -> CompositeBarrier:
+        """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
+        return cls(attacker_velocity="rbf", step1="composite")
 
     @classmethod
     def variants(cls) -> dict[str, CompositeBarrier]:
         """The named variants, by name (``quadguard run --variant NAME``)."""
         return {
             "default": cls(),
-            "observer": cls(attacker_velocity="observer"),
-            "per-barrier": cls(step1="rows", attacker_velocity="observer"),
+            "weighted": cls.weighted(),
+            "observer": cls(step1="composite"),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }

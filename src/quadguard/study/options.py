@@ -20,5 +20,5 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         "--variant",
         default="default",
         choices=VARIANTS,
-        help="composite-barrier variant: 'default' (D1-D5, docs/deviations.md), 'observer' (D1-D6), 'per-barrier' (D1-D7), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
+        help="composite-barrier variant: 'default' (D1-D7, docs/deviations.md), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
     )
