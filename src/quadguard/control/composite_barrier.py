@@ -59,7 +59,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from quadguard.control.attitude import AttitudeLoop, AttitudeState, robust_gain
-from quadguard.control.barrier import barrier_gradients, barrier_terms, eta_a, eta_e, geometry
+from quadguard.control.barrier import BarrierGradients, barrier_gradients, barrier_terms, eta_a, eta_e, geometry
 from quadguard.control.base import (
     AbstractController,
     ControlOutput,
@@ -223,7 +223,14 @@ class CompositeBarrier(AbstractController):
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
-        bg = barrier_gradients(mission, s, p, p_a)
+        if self.step1 == "rows":  # the two barriers' gradients, and their sums
+            per_barrier = jax.jacrev(barrier_terms, argnums=(1, 2, 3))(mission, s, p, p_a)
+            J_s, J_p, J_pa = per_barrier
+            bg = BarrierGradients(
+                V_p=jnp.sum(barrier_terms(mission, s, p, p_a)), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0)
+            )
+        else:
+            bg = barrier_gradients(mission, s, p, p_a)
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         e_a = eta_a(geo.d_a, geo.Omega_a)
         v_d = mission.v_d(s, geo.d_a)
@@ -245,7 +252,7 @@ class CompositeBarrier(AbstractController):
             alpha_v = a0 + bg.G_2 * (N - bg.G_2 @ a0) / (G2_sq + lam2)
             sigma, slack = v_d, jnp.zeros(())
         else:
-            alpha_v, sigma, slack = self._rows(knowledge, s, p, p_a, geo.d_a, v_d, va_hat, delta_hat, e_e, e_a, a0)
+            alpha_v, sigma, slack = self._rows(knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0)
         return StabilisingFunction(
             alpha_v=alpha_v,
             sigma=sigma,
@@ -259,7 +266,7 @@ class CompositeBarrier(AbstractController):
             slack=slack,
         )
 
-    def _rows(self, knowledge, s, p, p_a, d_a, v_d, va_hat, delta_hat, e_e, e_a, a0):
+    def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
 
             min  |alpha - alpha_e|^2 + w^2 (sigma - v_d)^2 + delta^2
@@ -272,7 +279,7 @@ class CompositeBarrier(AbstractController):
         Returns (alpha_v, sigma, delta)."""
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
-        J_s, J_p, J_pa = jax.jacfwd(barrier_terms, argnums=(1, 2, 3))(mission, s, p, p_a)
+        J_s, J_p, J_pa = per_barrier
         G_1 = -J_pa  # rows: tracking, safety
         K = jnp.stack([jnp.asarray(gains.K_e), jnp.asarray(gains.K_a)])
         eta = jnp.stack([e_e, e_a])

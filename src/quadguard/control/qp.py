@@ -34,6 +34,17 @@ class RowsSolution(NamedTuple):
     active: Bool[Array, " m"]  # which rows hold with equality
 
 
+def _solve(K: Float[Array, "m m"], r: Float[Array, " m"]) -> Float[Array, " m"]:
+    """K^-1 r; in closed form for one or two rows (the controllers' case), where a
+    general LU costs more than the rest of the QP."""
+    if K.shape[0] == 1:
+        return r / K[0, 0]
+    if K.shape[0] == 2:
+        det = K[0, 0] * K[1, 1] - K[0, 1] * K[1, 0]
+        return jnp.stack([K[1, 1] * r[0] - K[0, 1] * r[1], K[0, 0] * r[1] - K[1, 0] * r[0]]) / det
+    return jnp.linalg.solve(K, r)
+
+
 def project_rows(
     x0: Vec, A: Float[Array, "m n"], b: Float[Array, " m"], soft_weight: Float[Array, " m"] | None = None
 ) -> RowsSolution:
@@ -45,18 +56,17 @@ def project_rows(
     gram = A @ A.T + jnp.diag(inv_w)
     residual = A @ x0 - b
 
-    xs, lams, violations = [], [], []
+    best_x, best_lam, best_v = x0, jnp.zeros(m), jnp.inf
     for active in itertools.product((False, True), repeat=m):
         fm = jnp.asarray(active, dtype=A.dtype)
         # the active rows' KKT system, the inactive rows' multipliers pinned to zero
         K = gram * jnp.outer(fm, fm) + jnp.diag(1.0 - fm)
-        lam = jnp.linalg.solve(K, residual * fm)
+        lam = _solve(K, residual * fm)
         x = x0 - A.T @ lam
         # how far this active set is from the KKT conditions: a negative multiplier or
         # a violated row; <= 0 exactly for the optimum (which is unique)
-        violations.append(jnp.maximum(jnp.max(-lam), jnp.max(A @ x - b - lam * inv_w)))
-        xs.append(x)
-        lams.append(lam)
-    best = jnp.argmin(jnp.stack(violations))
-    lam = jnp.maximum(jnp.stack(lams)[best], 0.0)
-    return RowsSolution(x=jnp.stack(xs)[best], multipliers=lam, slack=lam * inv_w, active=lam > 0.0)
+        v = jnp.maximum(jnp.max(-lam), jnp.max(A @ x - b - lam * inv_w))
+        better = v < best_v
+        best_x, best_lam, best_v = jnp.where(better, x, best_x), jnp.where(better, lam, best_lam), jnp.minimum(v, best_v)
+    lam = jnp.maximum(best_lam, 0.0)
+    return RowsSolution(x=best_x, multipliers=lam, slack=lam * inv_w, active=lam > 0.0)
