@@ -142,3 +142,20 @@ def test_lead_figure8_ends_at_a_spurious_minimum_of_the_composite_barrier():
     cp = metrics.summary(r)["diagnosis"]["critical_point"]
     assert cp["kind"] == "local minimum", cp
     assert cp["balance"] < 0.1 and cp["alignment"] > 0.99 and cp["V_p"] > 1.0
+
+
+@pytest.mark.slow
+def test_headon_under_d7_keeps_safety_and_reports_the_tube_given_up():
+    """docs/zoo.md: with D7 the head-on file still stops, but at the tube's upper wall
+    with the safety margin intact, and summary.json's diagnosis says from when the
+    tracking row yielded to the safety row."""
+    import quadguard as qg
+    from quadguard import metrics
+
+    r = qg.simulate(load_scenario(EXAMPLES / "zoo" / "headon-accelerating.toml"), CompositeBarrier())
+    assert not r.ok
+    S = r.signals
+    assert S["margin_safety"].min() > 0.5
+    assert S["margin_upper"][-1] < 0.1
+    given_up = metrics.summary(r)["diagnosis"]["tube_given_up"]
+    assert given_up is not None and given_up["from_t"] < r.t[-1] and given_up["max_slack"] > 0

@@ -110,6 +110,9 @@ def diagnosis(result: SimulationResult) -> dict[str, Any] | None:
       p_a - p) and ``kind``: ``"local minimum"`` (all eigenvalues positive, the pulls
       cancelling, Step 1's decrease out of reach of any velocity), ``"saddle"``, or
       ``None`` where the pulls do not cancel (``balance`` >= 0.25);
+    * ``tube_given_up``: under D7, when the tracking row first yielded to the safety row
+      (``tracking_slack`` > 0) in the episode that ran into the stop, and the largest
+      slack (m/s), or ``None`` where it never yielded;
     * ``admissible_room_at_end``: the room the constraints left at the last saved time.
     """
     if result.status == "completed":
@@ -134,6 +137,21 @@ def diagnosis(result: SimulationResult) -> dict[str, Any] | None:
         out["t_H_p_norm_max"] = float(t[i])
         out["G_2_norm_there"] = _f(S["ctrl_G_2_norm"][i])
         out["critical_point"] = _critical_point_at(result, i)
+    if "ctrl_tracking_slack" in S and t.size:
+        slack = np.nan_to_num(S["ctrl_tracking_slack"], nan=np.inf)
+        yielding = slack > 0.0
+        out["tube_given_up"] = None
+        if yielding.any():
+            last = np.flatnonzero(yielding)[-1]
+            start = last
+            while start > 0 and yielding[start - 1]:
+                start -= 1
+            finite = slack[start : last + 1][np.isfinite(slack[start : last + 1])]
+            out["tube_given_up"] = {
+                "from_t": float(t[start]),
+                "to_t": float(t[last]),
+                "max_slack": _f(finite.max()) if finite.size else None,
+            }
     return out
 
 

@@ -67,11 +67,18 @@ def print_summary_table(summary: dict, console=None) -> None:
             console.print(
                 f"there the vehicle sat near a local minimum of V_p with V_p = {cp['V_p']:.3g} > 0 "
                 f"(the tracking and safety pulls cancel to {cp['balance']:.2f}; cos(p_d - p, p_a - p) = "
-                f"{cp['alignment']:.2f}): no velocity gives the decrease Step 1 asks for (docs/zoo.md)"
+                f"{cp['alignment']:.2f}): no velocity gives the composite decrease of (18) there (docs/zoo.md)"
             )
         elif cp.get("kind") == "saddle":
             console.print(
                 f"there the vehicle sat near a saddle of V_p (the pulls cancel to {cp['balance']:.2f}; docs/zoo.md)"
+            )
+        given_up = diag.get("tube_given_up")
+        if given_up:
+            console.print(
+                f"the tube was given up to safety from t = {given_up['from_t']:.2f} s "
+                "(D7's tracking row yielding to the safety row"
+                + (f", slack up to {given_up['max_slack']:.3g} m/s)" if given_up["max_slack"] is not None else ")")
             )
         if room["first_infeasible_t"] is not None:
             console.print(
