@@ -30,8 +30,8 @@ __all__ = [
     "make_controller",
 ]
 
-#: the composite-barrier variants by name (``CompositeBarrier.variants()``)
-VARIANTS = ("default", "weighted", "observer", "regularised", "printed")
+#: the composite-barrier variants' names, in the order of ``CompositeBarrier.variants()``
+VARIANTS = tuple(CompositeBarrier.variants())
 
 
 def make_controller(name: str, variant: str = "default"):

@@ -97,7 +97,7 @@ class StabilisingFunction(NamedTuple):
     G_1: Vec3
     G_2: Vec3
     N: Scalar  # the bracket of (18): the decrease of V_p demanded
-    slack: Scalar = jnp.zeros(())  # D7: how far the tracking row is given up to safety (m/s)
+    slack: Scalar  # D7: how far the tracking row is given up to safety (m/s); 0 otherwise
 
 
 class CompositeBarrier(AbstractController):
@@ -224,11 +224,11 @@ class CompositeBarrier(AbstractController):
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
         if self.step1 == "rows":  # the two barriers' gradients, and their sums
-            per_barrier = jax.jacrev(barrier_terms, argnums=(1, 2, 3))(mission, s, p, p_a)
-            J_s, J_p, J_pa = per_barrier
-            bg = BarrierGradients(
-                V_p=jnp.sum(barrier_terms(mission, s, p, p_a)), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0)
+            per_barrier, terms = jax.jacrev(lambda *a: (barrier_terms(*a),) * 2, argnums=(1, 2, 3), has_aux=True)(
+                mission, s, p, p_a
             )
+            J_s, J_p, J_pa = per_barrier
+            bg = BarrierGradients(V_p=jnp.sum(terms), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0))
         else:
             bg = barrier_gradients(mission, s, p, p_a)
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
@@ -242,14 +242,12 @@ class CompositeBarrier(AbstractController):
             + bg.G_1 @ va_hat
             - delta_hat * robust_gain(bg.G_1 @ bg.G_1, eps_r)
         )
-        G2_sq = bg.G_2 @ bg.G_2
         if self.feedforward:
             a0 = jax.jacfwd(mission.p_d, argnums=0)(s, geo.d_a) * v_d
         else:
             a0 = jnp.zeros(3)
-        lam2 = self.regularisation**2
         if self.step1 == "composite":
-            alpha_v = a0 + bg.G_2 * (N - bg.G_2 @ a0) / (G2_sq + lam2)
+            alpha_v = self._d1(a0, bg.G_2, N)
             sigma, slack = v_d, jnp.zeros(())
         else:
             alpha_v, sigma, slack = self._rows(knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0)
@@ -265,6 +263,11 @@ class CompositeBarrier(AbstractController):
             N=N,
             slack=slack,
         )
+
+    def _d1(self, a0: Vec3, G: Vec3, n: Scalar) -> Vec3:
+        """D1's regularised inverse of ``G^T alpha = n``: ``a0 + G (n - G^T a0) / (|G|^2 + lambda^2)``
+        (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18))."""
+        return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2)
 
     def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
@@ -286,10 +289,7 @@ class CompositeBarrier(AbstractController):
         gamma = jnp.asarray(self.growth, dtype=jnp.float64)
         c = jnp.asarray(self.ceiling, dtype=jnp.float64)
         comp = G_1 @ va_hat - delta_hat * robust_gain(jnp.sum(G_1**2, axis=1), eps_r)
-        G_e = J_p[0]
-        alpha_e = a0 + G_e * (-K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0] - G_e @ a0) / (
-            G_e @ G_e + self.regularisation**2
-        )
+        alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0])
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.yield_path_speed:
             # the decision is (alpha_v, w sigma), w = |dp_d/ds|: the path speed in m/s
