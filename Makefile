@@ -1,12 +1,12 @@
 # quadguard: two commands do everything on a fresh machine with Python 3.11.
 #   make run   - virtual environment, install, paper scenario, figures + summary.json
-#   make test  - install the test extras, run the whole test suite
+#   make test  - install the test extras, run the test suite (make test-studies: the long studies)
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= results/paper
 
-.PHONY: run test bench compare clean venv
+.PHONY: run test test-studies bench compare clean venv
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=python3 ...'"; exit 2; }
@@ -31,6 +31,10 @@ compare: $(VENV)/.installed-test
 
 test: $(VENV)/.installed-test
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+# the long closed-loop studies (marked `study`) that the default suite leaves out
+test-studies: $(VENV)/.installed-test
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m study
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench.py --out bench.json

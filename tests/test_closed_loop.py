@@ -97,6 +97,7 @@ def test_summary_reports_the_solver(paper_summary):
     assert paper_summary["violation"] is None
 
 
+@pytest.mark.study
 def test_law_as_printed_fails_on_the_paper_scenario():
     """The consistent reading of the printed law does not survive Section VI: the
     attitude lag makes the position loop demand a thrust that turns over (u_3 <= 0, where

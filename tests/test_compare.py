@@ -46,6 +46,7 @@ def comparison(tmp_path_factory):
     return out, results, comp
 
 
+@pytest.mark.study
 def test_comparison_json_has_every_key_per_controller(comparison):
     out, results, comp = comparison
     on_disk = json.loads((out / "comparison.json").read_text())
@@ -69,6 +70,7 @@ def test_comparison_json_has_every_key_per_controller(comparison):
     assert qp["infeasible_samples"] == int(np.sum(results["cbf_qp"].signals["ctrl_qp_infeasible"]))
 
 
+@pytest.mark.study
 def test_effort_and_progress_agree_with_the_trajectory_files(comparison):
     out, _, comp = comparison
     for label in compare.DEFAULT_CONTROLLERS:
@@ -82,6 +84,7 @@ def test_effort_and_progress_agree_with_the_trajectory_files(comparison):
         assert entry["peak_thrust"] == pytest.approx(data["F"].max(), rel=1e-8)
 
 
+@pytest.mark.study
 def test_markdown_table_and_figures(comparison):
     out, _, comp = comparison
     md = (out / "comparison.md").read_text()

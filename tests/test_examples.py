@@ -69,8 +69,12 @@ def cli_runs(tmp_path_factory):
     return run
 
 
+# the paper file runs in the default suite; the other examples are studies
+RUN_FILES = [p if p.stem == "paper" else pytest.param(p, marks=pytest.mark.study) for p in FILES]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("path", FILES, ids=[p.stem for p in FILES])
+@pytest.mark.parametrize("path", RUN_FILES, ids=[p.stem for p in FILES])
 def test_example_runs(path, cli_runs, capsys):
     rc, out = cli_runs(path)
     capsys.readouterr()
@@ -128,6 +132,7 @@ def test_zoo_scenario_is_valid_and_feasible(path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_lead_figure8_ends_at_a_spurious_minimum_of_the_composite_barrier():
     """docs/zoo.md: the interceptor parks 2 m ahead of the vehicle, beyond p_d, and the
     composite Step 1 of quadguard 0.2's default (D1-D5) stops where the tube's pull and
@@ -145,6 +150,7 @@ def test_lead_figure8_ends_at_a_spurious_minimum_of_the_composite_barrier():
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_headon_under_d7_keeps_safety_and_reports_the_tube_given_up():
     """docs/zoo.md: with D7 the head-on file still stops, but at the tube's upper wall
     with the safety margin intact, and summary.json's diagnosis says from when the

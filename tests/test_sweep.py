@@ -301,6 +301,7 @@ def _cli(args, env, **kw):
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_killed_sweep_resumes_to_the_uninterrupted_result(reference, cache_dir, tmp_path):
     ref_out, _ = reference
     out = tmp_path / "killed"
@@ -329,6 +330,7 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(reference, cache_dir, 
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_second_sweep_on_the_same_folder_is_refused_and_the_first_finishes(reference, cache_dir, tmp_path):
     """Two real processes, one folder: the second is refused in one line (exit 2) while
     the first holds the lock, and the first's result is the uninterrupted one."""
@@ -372,6 +374,7 @@ def test_a_lock_dies_with_its_holder(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_dask_local_cluster_matches_in_process(reference, cache_dir, tmp_path, monkeypatch):
     distributed = pytest.importorskip("dask.distributed")
     ref_out, _ = reference

@@ -14,6 +14,7 @@ def test_the_tutorial_has_code():
 
 
 @pytest.mark.slow
+@pytest.mark.study
 def test_the_tutorial_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     namespace: dict = {"__name__": "tutorial"}
