@@ -26,7 +26,7 @@ def _cmd_run(args) -> int:
     from quadguard.scenario import load
 
     enable_compilation_cache()
-    scenario = load(args.scenario, duration=args.duration)
+    scenario = load(args.scenario, duration=args.duration, rate_hz=args.rate_hz)
     controller = make_controller(args.controller, args.variant)
     _, summ = run_and_write(
         scenario, controller, Path(args.out), figures=not args.no_figures, animate=args.animate, html=args.html

@@ -233,6 +233,8 @@ def summary(result: SimulationResult) -> dict[str, Any]:
             "num_accepted_steps": result.num_accepted_steps,
             "num_rejected_steps": result.num_rejected_steps,
         },
+        # continuous-time control (rate_hz null), or sampled-data with its output held
+        "control": {"rate_hz": sc.control.rate_hz, "substeps": sc.control.substeps if sc.control.rate_hz else None},
     }
     if "ctrl_u3" in S:
         out["min_u3"] = _f(S["ctrl_u3"].min())

@@ -45,7 +45,7 @@ from jaxtyping import Array, Float, PyTree
 from quadguard.control.barrier import geometry, margins
 from quadguard.control.base import AbstractController
 from quadguard.model.rigid_body import PlantState, plant_vector_field
-from quadguard.scenario.spec import Scenario, check_feasible
+from quadguard.scenario.spec import Scenario, check_control, check_feasible
 
 Scalar = Float[Array, ""]
 
@@ -125,7 +125,12 @@ class RawSolution(eqx.Module):
 
 
 def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
-    """Integrate the closed loop over ``[0, scenario.duration]``. Pure and jittable."""
+    """Integrate the closed loop over ``[0, scenario.duration]``. Pure and jittable.
+
+    Continuous-time control (the default), or sampled-data control when
+    ``scenario.control.rate_hz`` is set (:func:`solve_sampled`)."""
+    if scenario.control.rate_hz is not None:
+        return solve_sampled(scenario, controller)
     settings = scenario.solver
     ts = jnp.asarray(scenario.save_times)
     args = (scenario, controller)
@@ -189,6 +194,106 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
         num_steps=sol.stats["num_steps"],
         num_accepted_steps=sol.stats["num_accepted_steps"],
         num_rejected_steps=sol.stats["num_rejected_steps"],
+    )
+
+
+def _event_flags(scenario: Scenario, controller: AbstractController, y: ClosedLoopState, u3: Scalar) -> Array:
+    """The stopping conditions of :func:`solve`, checked at one state (sampled-data
+    control): one flag per margin in MARGIN_NAMES (a margin at or below 0), thrust
+    reversal, non-finite state."""
+    leaves = jax.tree_util.tree_leaves(y)
+    nonfinite = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    if controller.terminates_on_violation:
+        marg = _margins_of(y, scenario, controller)
+        flags = [marg[name] <= 0.0 for name in MARGIN_NAMES] + [u3 <= 0.0]
+    else:
+        flags = [jnp.array(False)] * (len(MARGIN_NAMES) + 1)
+    return jnp.stack(flags + [nonfinite])
+
+
+def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolution:
+    """Sampled-data control: the law is evaluated at ``t_k = k T``, ``T = 1/rate_hz``;
+    its output ``(F, tau)`` is held over ``[t_k, t_k + T)`` (zero-order hold) and its own
+    state advanced by one explicit Euler step, ``x_c <- x_c + T f_c(t_k, ...)``, as flight
+    firmware does. Between samples the plant and the attacker are integrated with
+    ``Tsit5`` at ``substeps`` fixed steps per period (their input is held, so the
+    right-hand side is smooth there). Pure, jittable and ``jax.vmap``-able: a
+    ``lax.scan`` over saved intervals of scans over samples.
+
+    The stopping conditions of :func:`solve` (a margin at 0, the thrust turning over,
+    a non-finite state) are checked at every sample, so a run ends at the first sample
+    instant that sees one, and keeps that state. The saved grid falls on sample
+    instants (``check_control``)."""
+    control, settings = scenario.control, scenario.solver
+    check_control(control, scenario.duration, settings.save_dt)  # static: raises while tracing
+    T = 1.0 / control.rate_hz
+    per_save = int(round(settings.save_dt * control.rate_hz))
+    ts = jnp.asarray(scenario.save_times)
+    n_save = ts.shape[0]
+    knowledge, plant, attacker = scenario.knowledge, scenario.plant, scenario.attacker
+    n_flags = len(MARGIN_NAMES) + 2
+
+    def held(t, z, args):
+        ps, p_a = z
+        F, tau = args
+        return (
+            plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t)),
+            attacker.velocity(ps.p - p_a),
+        )
+
+    term = diffrax.ODETerm(held)
+    solver = diffrax.Tsit5()
+    grid = jnp.linspace(0.0, T, control.substeps + 1)
+
+    def sample(carry, _):
+        y, k, alive, mask = carry
+        t = k * T
+        out = controller(t, y.plant, y.p_a, y.controller, knowledge)
+        flags = _event_flags(scenario, controller, y, out.u[2])
+        stop = alive & jnp.any(flags)
+        mask = jnp.where(stop, flags, mask)
+        alive = alive & ~stop
+        F, tau = plant.actuate(out.F, out.tau)
+        sol = diffrax.diffeqsolve(
+            term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a), args=(F, tau),
+            stepsize_controller=diffrax.StepTo(t + grid), saveat=diffrax.SaveAt(t1=True),
+            max_steps=control.substeps,
+        )
+        ps, p_a = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
+        ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
+        nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl)
+        y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
+        return (y, k + alive.astype(k.dtype), alive, mask), None
+
+    def interval(carry, _):
+        carry, _ = jax.lax.scan(sample, carry, None, length=per_save)
+        y, k, alive, _ = carry
+        return carry, (y, jnp.where(alive, k * T, jnp.inf))
+
+    y0 = initial_state(scenario, controller)
+    start = (y0, jnp.array(0, dtype=jnp.int64), jnp.array(True), jnp.zeros(n_flags, dtype=bool))
+    (y_end, k_end, alive, mask), (ys, t_saved) = jax.lax.scan(interval, start, None, length=n_save - 1)
+    # a run that stops mid-interval: its end state is checked once more at t_end (a stop
+    # found in the last sample of the horizon is seen here too)
+    out_end = controller(k_end * T, y_end.plant, y_end.p_a, y_end.controller, knowledge)
+    end_flags = _event_flags(scenario, controller, y_end, out_end.u[2])
+    late = alive & jnp.any(end_flags)
+    mask = jnp.where(late, end_flags, mask)
+    t_saved = jnp.where(late & (jnp.arange(n_save - 1) == n_save - 2), jnp.inf, t_saved)
+    stopped = ~alive | late
+    ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
+    t_all = jnp.concatenate([jnp.zeros(1), t_saved])
+    steps = k_end * control.substeps
+    return RawSolution(
+        ts=t_all,
+        ys=ys,
+        t_final=k_end * T,
+        y_final=y_end,
+        result=jnp.where(stopped, diffrax.RESULTS.event_occurred._value, diffrax.RESULTS.successful._value),
+        event_mask=tuple(mask[i] for i in range(n_flags)),
+        num_steps=steps,
+        num_accepted_steps=steps,
+        num_rejected_steps=jnp.zeros_like(steps),
     )
 
 

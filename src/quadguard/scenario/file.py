@@ -67,6 +67,7 @@ from quadguard.scenario.rbf import RBFNetwork
 from quadguard.scenario.spec import (
     Attacker,
     AttitudeGains,
+    ControlSettings,
     Cylinder,
     Design,
     Feasibility,
@@ -77,6 +78,8 @@ from quadguard.scenario.spec import (
     Scenario,
     SolverName,
     SolverSettings,
+    check_control,
+    control_problem,
     feasibility,
 )
 
@@ -331,6 +334,13 @@ class SolverTable(_Table):
         return self
 
 
+class ControlTable(_Table):
+    """``[control]``: how the controller is executed (omit it for continuous control)."""
+
+    rate_hz: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False, description="a rate in Hz in (0, 1e5]")] | None = None
+    substeps: Annotated[int, Field(ge=1, le=1000, description="an integer in 1 .. 1000")] = 1
+
+
 class CylinderTable(_Table):
     """``[[obstacles]]``: a vertical cylinder (drawn in figures, reported as clearance)."""
 
@@ -359,6 +369,7 @@ class ScenarioTable(_Table):
     design: DesignTable
     initial: InitialTable
     solver: SolverTable = SolverTable()
+    control: ControlTable = ControlTable()
     obstacles: Annotated[list[CylinderTable], Field(max_length=MAX_OBSTACLES)] = []
     sweep: Annotated[dict[str, Any] | None, Field(description="a table of PATH = distribution string")] = None
 
@@ -390,6 +401,9 @@ class ScenarioTable(_Table):
                 f"duration / solver.save_dt = {n:.3g} saved points",
                 f"at most {MAX_SAVE_POINTS} saved points (raise solver.save_dt or shorten the run)",
             )
+        problem = control_problem(ControlSettings(**self.control.model_dump()), self.duration, self.solver.save_dt)
+        if problem is not None:
+            _fail(*problem)
         if self.initial.W_hat0 is not None and len(self.initial.W_hat0) != len(self.design.rbf.nu):
             _fail(
                 f"initial.W_hat0 has {len(self.initial.W_hat0)} rows but there are {len(self.design.rbf.nu)} RBF centres",
@@ -625,6 +639,7 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
         ),
         duration=float(table.duration),
         solver=SolverSettings(**so.model_dump()),
+        control=ControlSettings(**table.control.model_dump()),
         obstacles=tuple(
             Cylinder(centre=arr(c.centre), radius=c.radius, z_min=c.z_min, z_max=c.z_max) for c in table.obstacles
         ),
@@ -990,6 +1005,13 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         f"dtmin = {f(so.dtmin, 'solver.dtmin')}",
         f"save_dt = {f(so.save_dt, 'solver.save_dt')}",
     ]
+    if sc.control.rate_hz is not None:
+        L += [
+            "",
+            "[control]  # sampled-data control: the law every 1/rate_hz s, its output held",
+            f"rate_hz = {f(sc.control.rate_hz, 'control.rate_hz')}",
+            f"substeps = {int(sc.control.substeps)}",
+        ]
     for i, c in enumerate(sc.obstacles):
         w = f"obstacles[{i}]"
         L += [
@@ -1052,10 +1074,11 @@ def _cmd_check(args) -> int:
 
 
 
-def load(name_or_path: str | Path, duration: float | None = None) -> Scenario:
+def load(name_or_path: str | Path, duration: float | None = None, rate_hz: float | None = None) -> Scenario:
     """A built-in scenario by name, or a scenario file (``.toml``) by path.
 
-    ``duration`` overrides the horizon.
+    ``duration`` overrides the horizon; ``rate_hz`` sets sampled-data control
+    (``[control] rate_hz``).
     """
     text = str(name_or_path)
     if text in builtin.BUILTIN:
@@ -1069,6 +1092,9 @@ def load(name_or_path: str | Path, duration: float | None = None) -> Scenario:
         if not (duration > 0):
             raise ScenarioError(f"duration must be a positive number of seconds; got {duration}")
         sc = dataclasses.replace(sc, duration=float(duration))
+    if rate_hz is not None:
+        sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, rate_hz=float(rate_hz)))
+    check_control(sc.control, sc.duration, sc.solver.save_dt)
     return sc
 
 

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from quadguard.errors import InfeasibleScenarioError
+from quadguard.errors import InfeasibleScenarioError, ScenarioError
 from quadguard.scenario.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
@@ -192,6 +192,64 @@ class SolverSettings(eqx.Module):
     save_dt: float = eqx.field(static=True, default=0.01)
 
 
+#: the most controller samples one run may take (rate_hz x duration)
+MAX_SAMPLES = 10_000_000
+
+
+class ControlSettings(eqx.Module):
+    """How the controller is executed.
+
+    Attributes:
+        rate_hz: ``None`` (the default): the controller is part of the continuous-time
+            right-hand side, as in Theorems 5.1-5.2. A rate: sampled-data control, the
+            law evaluated every ``1 / rate_hz`` s, its output ``(F, tau)`` held between
+            samples (zero-order hold) and its own state advanced by one explicit Euler
+            step per sample, as flight firmware does; the plant and the attacker are
+            integrated between samples (``quadguard.simulate``).
+        substeps: fixed ``Tsit5`` steps of the plant per sample period. The plant is
+            smooth between samples (its input is held), so one step of 5 ms at 200 Hz is
+            accurate to about 1e-9 m (docs/numerics.md).
+    """
+
+    rate_hz: float | None = eqx.field(static=True, default=None, converter=lambda r: None if r is None else float(r))
+    substeps: int = eqx.field(static=True, default=1)
+
+    @property
+    def period(self) -> float | None:
+        return None if self.rate_hz is None else 1.0 / self.rate_hz
+
+
+def control_problem(control: ControlSettings, duration: float, save_dt: float) -> tuple[str, str] | None:
+    """``(problem, what is allowed)`` if the sampling does not fit the horizon (the saved
+    grid must fall on sample instants), else ``None``."""
+    if control.rate_hz is None:
+        return None
+    rate = control.rate_hz
+    if not (rate > 0 and np.isfinite(rate)):
+        return f"control.rate_hz = {rate} is not a positive rate", "a rate in Hz, or no rate for continuous control"
+    if not (isinstance(control.substeps, int) and 1 <= control.substeps <= 1000):
+        return f"control.substeps = {control.substeps}", "an integer in 1 .. 1000"
+    per_save = save_dt * rate
+    if abs(per_save - round(per_save)) > 1e-9 * max(1.0, per_save) or round(per_save) < 1:
+        return (
+            f"control.rate_hz = {rate:g} puts {per_save:.6g} samples in each saved interval (solver.save_dt = {save_dt:g} s)",
+            f"a whole multiple of 1/save_dt = {1 / save_dt:g} Hz",
+        )
+    if duration * rate > MAX_SAMPLES:
+        return (
+            f"control.rate_hz = {rate:g} over {duration:g} s is {duration * rate:.3g} samples",
+            f"at most {MAX_SAMPLES:.0e} samples (lower the rate or shorten the run)",
+        )
+    return None
+
+
+def check_control(control: ControlSettings, duration: float, save_dt: float) -> None:
+    """Raise :class:`ScenarioError` (one line) if :func:`control_problem` finds one."""
+    problem = control_problem(control, duration, save_dt)
+    if problem is not None:
+        raise ScenarioError(f"{problem[0]}; allowed: {problem[1]}")
+
+
 class Cylinder(eqx.Module):
     """A static vertical cylinder (drawn in figures, reported as clearance)."""
 
@@ -226,6 +284,7 @@ class Scenario(eqx.Module):
     duration: float = eqx.field(static=True)
     solver: SolverSettings = SolverSettings()
     obstacles: tuple[Cylinder, ...] = ()
+    control: ControlSettings = ControlSettings()
     description: str = eqx.field(static=True, default="")
 
     @property
@@ -331,6 +390,7 @@ def replace(scenario: Scenario, where: Callable, value) -> Scenario:
 __all__ = [
     "Attacker",
     "AttitudeGains",
+    "ControlSettings",
     "Cylinder",
     "Design",
     "Feasibility",
@@ -342,6 +402,8 @@ __all__ = [
     "PositionGains",
     "Scenario",
     "SolverSettings",
+    "check_control",
+    "control_problem",
     "check_feasible",
     "feasibility",
     "initial_path_speed",

@@ -436,6 +436,7 @@ def run_matrix(
     out: Path,
     *,
     duration: float | None = None,
+    rate_hz: float | None = None,
     figures: bool = True,
     progress=None,
 ) -> dict[str, Any]:
@@ -445,7 +446,7 @@ def run_matrix(
     from quadguard import scenario as scenarios
 
     out = Path(out)
-    loaded = [scenarios.load(name, duration=duration) for name in scenario_names]  # bad input fails first
+    loaded = [scenarios.load(name, duration=duration, rate_hz=rate_hz) for name in scenario_names]  # bad input fails first
     seen: set[str] = set()
     for sc in loaded:
         if sc.name in seen:
@@ -482,7 +483,7 @@ def _cmd_compare(args) -> int:
     out = Path(args.out)
     if len(names) > 1:
         matrix = run_matrix(
-            names, specs, out, duration=args.duration, figures=not args.no_figures,
+            names, specs, out, duration=args.duration, rate_hz=args.rate_hz, figures=not args.no_figures,
             progress=lambda msg: console.print(msg),
         )
         print((out / "matrix.md").read_text())
@@ -491,7 +492,7 @@ def _cmd_compare(args) -> int:
             (n, lab) for n in matrix["scenarios"] for lab in matrix["controllers"] if not matrix["cells"][n][lab]["completed"]
         ]
         return 1 if ended else 0
-    scenario = scenarios.load(names[0], duration=args.duration)
+    scenario = scenarios.load(names[0], duration=args.duration, rate_hz=args.rate_hz)
     _, comparison = run_comparison(
         scenario, specs, out, figures=not args.no_figures, progress=lambda msg: console.print(msg)
     )

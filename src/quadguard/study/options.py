@@ -8,9 +8,15 @@ from quadguard.control import VARIANTS
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
-    """``--scenario`` and ``--duration``, shared by every command that simulates."""
+    """``--scenario``, ``--duration`` and ``--rate-hz``, shared by every command that simulates."""
     p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
     p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help="sampled-data control: the law every 1/RATE s, its output held (default: the scenario's [control], else continuous)",
+    )
 
 
 def add_controller_options(p: argparse.ArgumentParser) -> None:

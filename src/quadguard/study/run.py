@@ -41,6 +41,7 @@ def print_summary_table(summary: dict, console=None) -> None:
         ("min u_3 (N)", summary.get("min_u3")),
         ("max attitude error, 2nd half (rad)", summary["max_attitude_error_last_half"]),
         ("least room the constraints left (m)", summary["admissible_room"]["min_margin"]),
+        ("control", "continuous" if summary["control"]["rate_hz"] is None else f"sampled at {summary['control']['rate_hz']:g} Hz, output held"),
         ("solver steps", summary["solver"]["num_steps"]),
         ("compile time (s)", summary["compile_time_s"]),
         ("wall time (s)", summary["wall_time_s"]),

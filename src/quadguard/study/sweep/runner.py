@@ -63,6 +63,7 @@ class SweepConfig:
         seed: PRNG seed of the draws.
         vary: ``PATH=DIST`` / ``PATH*=DIST`` specs.
         duration: horizon override, s (``None``: the scenario's).
+        rate_hz: sampled-data control at this rate (``None``: the scenario's).
     """
 
     scenario_ref: str
@@ -72,6 +73,7 @@ class SweepConfig:
     seed: int = 0
     vary: tuple[str, ...] = ()
     duration: float | None = None
+    rate_hz: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.n, int) and self.n >= 1):
@@ -114,7 +116,7 @@ class Prepared:
             "n": self.config.n,
             "seed": self.config.seed,
             "vary": [s.text for s in self.specs],
-        }
+        } | ({"rate_hz": float(self.scenario.control.rate_hz)} if self.scenario.control.rate_hz is not None else {})
 
     @property
     def identity_hash(self) -> str:
@@ -136,12 +138,12 @@ class Prepared:
         )
 
 
-def _load_scenario(ref: str, duration: float | None, text: str | None):
+def _load_scenario(ref: str, duration: float | None, text: str | None, rate_hz: float | None = None):
     from quadguard import scenario as scenarios
 
     local = _scenario_file(ref)
     if text is None or (local is not None and local.read_text() == text):
-        return scenarios.load(ref, duration=duration)
+        return scenarios.load(ref, duration=duration, rate_hz=rate_hz)
     # a remote worker without the file: rebuild it from the text the client sent
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = Path(tempfile.gettempdir()) / f"quadguard-sweep-{digest}"
@@ -151,7 +153,7 @@ def _load_scenario(ref: str, duration: float | None, text: str | None):
         from quadguard.io import atomic_write_text
 
         atomic_write_text(path, text)
-    return scenarios.load(str(path), duration=duration)
+    return scenarios.load(str(path), duration=duration, rate_hz=rate_hz)
 
 
 def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
@@ -162,7 +164,7 @@ def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
 
     if scenario_text is None:
         scenario_text = _scenario_text(config.scenario_ref)
-    scenario = _load_scenario(config.scenario_ref, config.duration, scenario_text)
+    scenario = _load_scenario(config.scenario_ref, config.duration, scenario_text, config.rate_hz)
     controller = make_controller(config.controller, config.variant)
     specs = sorted((parse_vary(scenario, v) for v in config.vary), key=lambda s: s.path)
     check_unique(specs)
@@ -694,6 +696,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
         seed=args.seed,
         vary=_merge_vary(_sweep_section(args.scenario), args.vary or []),
         duration=args.duration,
+        rate_hz=args.rate_hz,
     )
     return config, {"memory": args.memory, "chunk_size": args.chunk_size}
 
