@@ -185,15 +185,18 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
     }
 
 
-def bench_sweep(horizon: float, batches: list[int], seed: int = 0) -> dict:
-    """Throughput of the batched sweep program (excluding compilation)."""
+def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: float | None = None) -> dict:
+    """Throughput of the batched sweep program (excluding compilation); ``rate_hz``:
+    sampled-data control at that rate (the fixed-rate loop)."""
     import jax
 
     from quadguard.study.sweep.runner import SweepConfig, prepare
     from quadguard.study.sweep.batch import make_batch_fn
     from quadguard.study.sweep.params import sample
 
-    prep = prepare(SweepConfig(scenario_ref="paper", n=max(batches), seed=seed, vary=VARY, duration=horizon))
+    prep = prepare(
+        SweepConfig(scenario_ref="paper", n=max(batches), seed=seed, vary=VARY, duration=horizon, rate_hz=rate_hz)
+    )
     out = {}
     for B in batches:
         fn = make_batch_fn(prep.scenario, prep.controller, prep.specs)
@@ -263,6 +266,37 @@ def bench_animate(duration: float) -> dict:
     return {"wall_s": wall, "bytes": size, "writer": out.suffix}
 
 
+def bench_sampled(duration: float, rate_hz: float, batch: int) -> dict:
+    """Sampled-data control at ``rate_hz`` against the adaptive continuous-time loop:
+    the paper run (best of two, after compilation) and the batched sweep program at
+    the full horizon, same draws, same batch."""
+    import dataclasses
+
+    import quadguard as qg
+    from quadguard.scenario.spec import ControlSettings
+
+    base = qg.scenario.paper(duration=duration)
+    sc = dataclasses.replace(base, control=ControlSettings(rate_hz=rate_hz))
+    runs = [qg.simulate(sc, qg.CompositeBarrier()) for _ in range(2)]
+    best = min(runs, key=lambda r: r.wall_time_s)
+    adaptive = bench_sweep(duration, [batch])[str(batch)]
+    sampled = bench_sweep(duration, [batch], rate_hz=rate_hz)[str(batch)]
+    S = best.signals
+    return {
+        "rate_hz": rate_hz,
+        "paper_run_wall_s": best.wall_time_s,
+        "paper_run_status": best.status,
+        "paper_run_min_margins": [float(S[f"margin_{k}"].min()) for k in ("safety", "upper", "lower")],
+        "paper_run_compile_s": best.compile_time_s,
+        "batch": batch,
+        "adaptive_runs_per_s": adaptive["runs_per_s"],
+        "sampled_runs_per_s": sampled["runs_per_s"],
+        "speedup": sampled["runs_per_s"] / adaptive["runs_per_s"],
+        "adaptive": adaptive,
+        "sampled": sampled,
+    }
+
+
 def bench_full_horizon(batch: int, duration: float) -> dict:
     """The batched program over the paper's full 20-s horizon at one small batch."""
     return bench_sweep(duration, [batch])[str(batch)]
@@ -310,6 +344,8 @@ def main(argv=None) -> int:
         if args.full_horizon_batch > 0:
             print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
             full = bench_full_horizon(args.full_horizon_batch, duration)
+        print("sampled-data control at 200 Hz against the adaptive loop ...", flush=True)
+        samp = bench_sampled(duration, 200.0, 4 if args.smoke else 32)
         print("animation of the paper run ...", flush=True)
         anim = bench_animate(duration)
     self_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -332,7 +368,10 @@ def main(argv=None) -> int:
             "sweep_1000_peak_rss_mb": s1000["peak_rss_mb"],
             "peak_rss_mb": max(self_rss, child_rss),
             "animate_paper_s": anim["wall_s"],
+            "sampled_200hz_paper_run_wall_s": samp["paper_run_wall_s"],
+            "sampled_200hz_sweep_speedup": samp["speedup"],
             "details": {
+                "sampled_200hz": samp,
                 "animate": anim,
                 "compile": comp,
                 "compile_EQX_ON_ERROR_nan": comp_nan,
@@ -421,6 +460,10 @@ def print_table(r: dict) -> None:
     if full:
         t.add_row(f"sweep runs/s, batch {full['batch']}, 20-s horizon", f"{full['runs_per_s']:.3g}", "")
         t.add_row("  -> 1000 runs at 20 s (extrapolated, s)", f"{full['implied_1000_run_wall_s_extrapolated']:.3g}", "")
+    s = r["details"]["sampled_200hz"]
+    row("paper run at 200 Hz, output held: wall after compile (s)", "sampled_200hz_paper_run_wall_s")
+    t.add_row(f"  sweep runs/s at batch {s['batch']}, 20 s: 200 Hz / adaptive",
+              f"{s['sampled_runs_per_s']:.3g} / {s['adaptive_runs_per_s']:.3g} (x{s['speedup']:.2f})", "")
     row("peak RSS (MB)", "peak_rss_mb", "{:.0f}")
     p = r["details"]["profile"]
     t.add_row("paper run: steps (rejected)", f"{p['num_steps']} ({p['num_rejected_steps']})", "")
