@@ -45,6 +45,7 @@ from jaxtyping import Array, Float, PyTree
 from quadguard.control.barrier import geometry, margins
 from quadguard.control.base import AbstractController
 from quadguard.model.rigid_body import PlantState, plant_vector_field
+from quadguard.model.sensing import DelayLine
 from quadguard.scenario.spec import Scenario, check_control, check_feasible
 
 Scalar = Float[Array, ""]
@@ -122,6 +123,9 @@ class RawSolution(eqx.Module):
     num_steps: Array
     num_accepted_steps: Array
     num_rejected_steps: Array
+    # sampled-data control with sensing: what the controller measured at each saved
+    # instant (plant, p_a), so that the saved signals are the outputs it applied
+    measured: tuple | None = None
 
 
 def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
@@ -129,6 +133,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
 
     Continuous-time control (the default), or sampled-data control when
     ``scenario.control.rate_hz`` is set (:func:`solve_sampled`)."""
+    check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing)  # static
     if scenario.control.rate_hz is not None:
         return solve_sampled(scenario, controller)
     settings = scenario.solver
@@ -225,7 +230,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     instant that sees one, and keeps that state. The saved grid falls on sample
     instants (``check_control``)."""
     control, settings = scenario.control, scenario.solver
-    check_control(control, scenario.duration, settings.save_dt)  # static: raises while tracing
+    check_control(control, scenario.duration, settings.save_dt, scenario.sensing)  # static: raises while tracing
     T = 1.0 / control.rate_hz
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
@@ -245,10 +250,16 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     solver = diffrax.Tsit5()
     grid = jnp.linspace(0.0, T, control.substeps + 1)
 
+    sensing = scenario.sensing
+
     def sample(carry, _):
-        y, k, alive, mask = carry
+        y, k, alive, mask, line = carry
         t = k * T
-        out = controller(t, y.plant, y.p_a, y.controller, knowledge)
+        if sensing is None:
+            seen_plant, seen_p_a = y.plant, y.p_a
+        else:
+            line, seen_plant, seen_p_a = line.push_and_read(k, *sensing.measure(k, y.plant, y.p_a))
+        out = controller(t, seen_plant, seen_p_a, y.controller, knowledge)
         flags = _event_flags(scenario, controller, y, out.u[2])
         stop = alive & jnp.any(flags)
         mask = jnp.where(stop, flags, mask)
@@ -263,19 +274,31 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
         nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl)
         y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
-        return (y, k + alive.astype(k.dtype), alive, mask), None
+        return (y, k + alive.astype(k.dtype), alive, mask, line), (seen_plant, seen_p_a)
 
     def interval(carry, _):
-        carry, _ = jax.lax.scan(sample, carry, None, length=per_save)
-        y, k, alive, _ = carry
-        return carry, (y, jnp.where(alive, k * T, jnp.inf))
+        carry, seen = jax.lax.scan(sample, carry, None, length=per_save)
+        y, k, alive = carry[:3]
+        # and what the controller saw at this interval's first sample (its saved start)
+        return carry, (y, jnp.where(alive, k * T, jnp.inf), jax.tree_util.tree_map(lambda x: x[0], seen))
 
     y0 = initial_state(scenario, controller)
-    start = (y0, jnp.array(0, dtype=jnp.int64), jnp.array(True), jnp.zeros(n_flags, dtype=bool))
-    (y_end, k_end, alive, mask), (ys, t_saved) = jax.lax.scan(interval, start, None, length=n_save - 1)
+    k0 = jnp.array(0, dtype=jnp.int64)
+    if sensing is None:
+        line = None
+    else:
+        line = DelayLine.filled(sensing.delay_samples + 1, *sensing.measure(k0, y0.plant, y0.p_a))
+    start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line)
+    (y_end, k_end, alive, mask, line_end), (ys, t_saved, seen_saved) = jax.lax.scan(
+        interval, start, None, length=n_save - 1
+    )
     # a run that stops mid-interval: its end state is checked once more at t_end (a stop
     # found in the last sample of the horizon is seen here too)
-    out_end = controller(k_end * T, y_end.plant, y_end.p_a, y_end.controller, knowledge)
+    if sensing is None:
+        seen_final = (y_end.plant, y_end.p_a)
+    else:
+        _, *seen_final = line_end.push_and_read(k_end, *sensing.measure(k_end, y_end.plant, y_end.p_a))
+    out_end = controller(k_end * T, seen_final[0], seen_final[1], y_end.controller, knowledge)
     end_flags = _event_flags(scenario, controller, y_end, out_end.u[2])
     late = alive & jnp.any(end_flags)
     mask = jnp.where(late, end_flags, mask)
@@ -294,13 +317,26 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         num_steps=steps,
         num_accepted_steps=steps,
         num_rejected_steps=jnp.zeros_like(steps),
+        measured=None if sensing is None else _measured_at_saves(seen_saved, tuple(seen_final)),
     )
 
 
-def outputs(scenario: Scenario, controller: AbstractController, t: Scalar, y: ClosedLoopState) -> dict:
+def _measured_at_saves(seen_saved, seen_final) -> tuple:
+    """What the controller measured at each saved instant, aligned with ``ys``:
+    ``seen_saved[j]`` is its measurement at the first sample of saved interval j (at
+    save j), and the last slot is the end state's (``t_final``)."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), seen_saved, seen_final)
+
+
+def outputs(
+    scenario: Scenario, controller: AbstractController, t: Scalar, y: ClosedLoopState, measured: tuple | None = None
+) -> dict:
     """Every signal of Figs 4-10 at one (t, y): the controller's outputs, the
-    geometry and the margins."""
-    out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
+    geometry and the margins. ``measured = (plant, p_a)``: what the controller saw
+    (sampled-data control with sensing); its outputs are then computed from that, the
+    geometry and margins from the true state."""
+    seen_plant, seen_p_a = (y.plant, y.p_a) if measured is None else measured
+    out = controller(t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
     F_delivered, tau_delivered = scenario.plant.actuate(out.F, out.tau)
@@ -330,12 +366,16 @@ def outputs(scenario: Scenario, controller: AbstractController, t: Scalar, y: Cl
     }
     if scenario.obstacles:
         sig["obstacle_clearance"] = jnp.stack([c.clearance(y.plant.p) for c in scenario.obstacles])
+    if measured is not None:
+        sig["p_measured"] = seen_plant.p
+        sig["Theta_measured"] = seen_plant.Theta
+        sig["p_a_measured"] = seen_p_a
     return sig
 
 
-def trajectory_outputs(scenario: Scenario, controller: AbstractController, ts, ys) -> dict:
+def trajectory_outputs(scenario: Scenario, controller: AbstractController, ts, ys, measured=None) -> dict:
     """:func:`outputs` over a saved trajectory (vmapped over time)."""
-    return jax.vmap(lambda t, y: outputs(scenario, controller, t, y))(ts, ys)
+    return jax.vmap(lambda t, y, m: outputs(scenario, controller, t, y, m))(ts, ys, measured)
 
 
 # --- host side ----------------------------------------------------------------------
@@ -446,12 +486,17 @@ def to_result(
     t_final = float(raw.t_final)
     keep = np.isfinite(ts) & (ts <= t_final)
     ys = jax.tree_util.tree_map(lambda x: np.asarray(x)[keep], raw.ys)
+    # what the controller measured (sampled-data sensing), aligned with ys; its last slot is the end state's
+    measured = None if raw.measured is None else jax.tree_util.tree_map(np.asarray, raw.measured)
+    seen = None if measured is None else jax.tree_util.tree_map(lambda x: x[: keep.size][keep], measured)
     ts = ts[keep]
     if not ts.size or t_final > ts[-1] + 1e-12:
         # append the end state (event time, or the last step of a failed run)
         ys = jax.tree_util.tree_map(
             lambda a, b: np.concatenate([a, np.asarray(b)[None]], axis=0), ys, raw.y_final
         )
+        if seen is not None:
+            seen = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b[-1:]], axis=0), seen, measured)
         ts = np.append(ts, t_final)
     finite_per_leaf = [
         np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))) for x in jax.tree_util.tree_leaves(ys)
@@ -461,8 +506,10 @@ def to_result(
         first_bad = int(np.argmin(finite))
         ts = ts[:first_bad]
         ys = jax.tree_util.tree_map(lambda x: x[:first_bad], ys)
+        if seen is not None:
+            seen = jax.tree_util.tree_map(lambda x: x[:first_bad], seen)
     signals = jax.tree_util.tree_map(
-        np.asarray, _trajectory_outputs_jit(scenario, controller, jnp.asarray(ts), ys)
+        np.asarray, _trajectory_outputs_jit(scenario, controller, jnp.asarray(ts), ys, seen)
     )
     return SimulationResult(
         scenario=scenario,

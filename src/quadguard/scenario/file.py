@@ -76,6 +76,7 @@ from quadguard.scenario.spec import (
     Plant,
     PositionGains,
     Scenario,
+    Sensing,
     SolverName,
     SolverSettings,
     check_control,
@@ -341,6 +342,18 @@ class ControlTable(_Table):
     substeps: Annotated[int, Field(ge=1, le=1000, description="an integer in 1 .. 1000")] = 1
 
 
+class SensingTable(_Table):
+    """``[sensing]``: measurement noise (standard deviations) and delay; needs ``[control] rate_hz``."""
+
+    sigma_p: NonNegative = 0.0
+    sigma_v: NonNegative = 0.0
+    sigma_Theta: NonNegative = 0.0
+    sigma_omega: NonNegative = 0.0
+    sigma_p_a: NonNegative = 0.0
+    delay_s: NonNegative = 0.0
+    seed: Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")] = 0
+
+
 class CylinderTable(_Table):
     """``[[obstacles]]``: a vertical cylinder (drawn in figures, reported as clearance)."""
 
@@ -370,6 +383,7 @@ class ScenarioTable(_Table):
     initial: InitialTable
     solver: SolverTable = SolverTable()
     control: ControlTable = ControlTable()
+    sensing: SensingTable | None = None
     obstacles: Annotated[list[CylinderTable], Field(max_length=MAX_OBSTACLES)] = []
     sweep: Annotated[dict[str, Any] | None, Field(description="a table of PATH = distribution string")] = None
 
@@ -401,9 +415,17 @@ class ScenarioTable(_Table):
                 f"duration / solver.save_dt = {n:.3g} saved points",
                 f"at most {MAX_SAVE_POINTS} saved points (raise solver.save_dt or shorten the run)",
             )
-        problem = control_problem(ControlSettings(**self.control.model_dump()), self.duration, self.solver.save_dt)
+        sensing = None if self.sensing is None else Sensing()
+        problem = control_problem(ControlSettings(**self.control.model_dump()), self.duration, self.solver.save_dt, sensing)
         if problem is not None:
             _fail(*problem)
+        if self.sensing is not None:
+            k = self.sensing.delay_s * self.control.rate_hz
+            if abs(k - round(k)) > 1e-9 * max(1.0, k):
+                _fail(
+                    f"sensing.delay_s = {self.sensing.delay_s:g} s is {k:.6g} sample periods at {self.control.rate_hz:g} Hz",
+                    f"a whole number of periods (multiples of {1 / self.control.rate_hz:g} s)",
+                )
         if self.initial.W_hat0 is not None and len(self.initial.W_hat0) != len(self.design.rbf.nu):
             _fail(
                 f"initial.W_hat0 has {len(self.initial.W_hat0)} rows but there are {len(self.design.rbf.nu)} RBF centres",
@@ -640,6 +662,12 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
         duration=float(table.duration),
         solver=SolverSettings(**so.model_dump()),
         control=ControlSettings(**table.control.model_dump()),
+        sensing=None
+        if table.sensing is None
+        else Sensing(
+            **table.sensing.model_dump(exclude={"delay_s"}),
+            delay_samples=int(round(table.sensing.delay_s * table.control.rate_hz)),
+        ),
         obstacles=tuple(
             Cylinder(centre=arr(c.centre), radius=c.radius, z_min=c.z_min, z_max=c.z_max) for c in table.obstacles
         ),
@@ -1012,6 +1040,13 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
             f"rate_hz = {f(sc.control.rate_hz, 'control.rate_hz')}",
             f"substeps = {int(sc.control.substeps)}",
         ]
+    if sc.sensing is not None:
+        se = sc.sensing
+        L += ["", "[sensing]  # measurement noise (standard deviations) and delay; the attacker's velocity is never measured"]
+        for name in ("sigma_p", "sigma_v", "sigma_Theta", "sigma_omega", "sigma_p_a"):
+            L.append(f"{name} = {f(getattr(se, name), 'sensing.' + name)}")
+        L.append(f"delay_s = {f(se.delay_samples / sc.control.rate_hz, 'sensing.delay_s')}")
+        L.append(f"seed = {int(se.seed)}")
     for i, c in enumerate(sc.obstacles):
         w = f"obstacles[{i}]"
         L += [
@@ -1094,7 +1129,7 @@ def load(name_or_path: str | Path, duration: float | None = None, rate_hz: float
         sc = dataclasses.replace(sc, duration=float(duration))
     if rate_hz is not None:
         sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, rate_hz=float(rate_hz)))
-    check_control(sc.control, sc.duration, sc.solver.save_dt)
+    check_control(sc.control, sc.duration, sc.solver.save_dt, sc.sensing)
     return sc
 
 

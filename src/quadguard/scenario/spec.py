@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
+from quadguard.model.sensing import Sensing
 from quadguard.scenario.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
@@ -219,10 +220,15 @@ class ControlSettings(eqx.Module):
         return None if self.rate_hz is None else 1.0 / self.rate_hz
 
 
-def control_problem(control: ControlSettings, duration: float, save_dt: float) -> tuple[str, str] | None:
+def control_problem(
+    control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None
+) -> tuple[str, str] | None:
     """``(problem, what is allowed)`` if the sampling does not fit the horizon (the saved
-    grid must fall on sample instants), else ``None``."""
+    grid must fall on sample instants), or sensing is asked of a continuous controller,
+    else ``None``."""
     if control.rate_hz is None:
+        if sensing is not None:
+            return "sensing (noise, delay) is set but the controller is continuous", "set [control] rate_hz (or --rate-hz): a measurement is taken at each sample"
         return None
     rate = control.rate_hz
     if not (rate > 0 and np.isfinite(rate)):
@@ -243,9 +249,9 @@ def control_problem(control: ControlSettings, duration: float, save_dt: float) -
     return None
 
 
-def check_control(control: ControlSettings, duration: float, save_dt: float) -> None:
+def check_control(control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None) -> None:
     """Raise :class:`ScenarioError` (one line) if :func:`control_problem` finds one."""
-    problem = control_problem(control, duration, save_dt)
+    problem = control_problem(control, duration, save_dt, sensing)
     if problem is not None:
         raise ScenarioError(f"{problem[0]}; allowed: {problem[1]}")
 
@@ -285,6 +291,7 @@ class Scenario(eqx.Module):
     solver: SolverSettings = SolverSettings()
     obstacles: tuple[Cylinder, ...] = ()
     control: ControlSettings = ControlSettings()
+    sensing: Sensing | None = None  # measurement noise and delay (sampled-data control only)
     description: str = eqx.field(static=True, default="")
 
     @property
@@ -401,6 +408,7 @@ __all__ = [
     "Plant",
     "PositionGains",
     "Scenario",
+    "Sensing",
     "SolverSettings",
     "check_control",
     "control_problem",

@@ -74,10 +74,10 @@ def _trapezoid(y, t):
     return jnp.sum(0.5 * (y[1:] + y[:-1]) * (t[1:] - t[:-1]))
 
 
-def point_metrics(scenario: Scenario, controller: AbstractController, t, y) -> dict[str, jax.Array]:
+def point_metrics(scenario: Scenario, controller: AbstractController, t, y, measured=None) -> dict[str, jax.Array]:
     """The few per-instant numbers the summary needs (a subset of
     :func:`quadguard.simulate.outputs`), so a batch never holds every signal."""
-    S = outputs(scenario, controller, t, y)
+    S = outputs(scenario, controller, t, y, measured)
     out = {
         **{f"margin_{k}": S[f"margin_{k}"] for k in MARGIN_NAMES},
         "d_a": S["d_a"],
@@ -113,11 +113,17 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
     def finite_state(y):
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)]))
 
-    def at(t, y):
-        return finite_state(y), point_metrics(scenario, controller, t, y)
+    def at(t, y, m=None):
+        return finite_state(y), point_metrics(scenario, controller, t, y, m)
 
-    fin_grid, P_grid = jax.lax.map(lambda ty: at(*ty), (raw.ts, raw.ys))
-    fin_end, P_end = at(raw.t_final, raw.y_final)
+    if raw.measured is None:  # the controller saw the true state
+        fin_grid, P_grid = jax.lax.map(lambda ty: at(*ty), (raw.ts, raw.ys))
+        fin_end, P_end = at(raw.t_final, raw.y_final)
+    else:  # sampled-data sensing: what it measured, aligned with ys (last slot: the end state's)
+        m_grid = jax.tree_util.tree_map(lambda x: x[:n], raw.measured)
+        m_end = jax.tree_util.tree_map(lambda x: x[-1], raw.measured)
+        fin_grid, P_grid = jax.lax.map(lambda tym: at(*tym), (raw.ts, raw.ys, m_grid))
+        fin_end, P_end = at(raw.t_final, raw.y_final, m_end)
     finite = jnp.concatenate([fin_grid, fin_end[None]])
     P = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), P_grid, P_end)
     # kept points: the grid up to the end (+ the end state), cut at the first non-finite

@@ -1,0 +1,134 @@
+"""Sensing under sampled-data control: Gaussian noise with explicit keys and a delay
+of whole samples. Checks: the noise has its statistics (zero mean, the given standard
+deviation, white from sample to sample), a run is reproducible from its seed, zero
+noise is the noiseless run to the bit, the delay line returns the measurement of
+``delay`` samples before, the saved signals are what the controller saw, and the
+scenario file refuses sensing without a rate on one line."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadguard  # noqa: F401  (x64)
+from quadguard import cli, scenarios
+from quadguard.control import CompositeBarrier
+from quadguard.control.observer import AttackerObserver
+from quadguard.errors import ScenarioError
+from quadguard.model.rigid_body import PlantState
+from quadguard.model.sensing import DelayLine, Sensing
+from quadguard.scenario.file import dump_scenario, load_scenario
+from quadguard.scenario.spec import ControlSettings
+from quadguard.simulate import simulate
+
+#: the noise of issue 10's target: 1 cm, 0.5 degree, 5 cm on the attacker
+TARGET = dict(sigma_p=0.01, sigma_Theta=np.deg2rad(0.5), sigma_p_a=0.05)
+
+
+def noisy(sc, rate=200.0, **kw):
+    return dataclasses.replace(sc, control=ControlSettings(rate_hz=rate), sensing=Sensing(**kw))
+
+
+def test_noise_is_white_gaussian_with_the_given_deviations():
+    se = Sensing(sigma_p=0.01, sigma_v=0.02, sigma_Theta=0.003, sigma_omega=0.04, sigma_p_a=0.05, seed=7)
+    zero = PlantState(p=jnp.zeros(3), v=jnp.zeros(3), Theta=jnp.zeros(3), omega=jnp.zeros(3))
+    k = jnp.arange(20_000)
+    m, pa = jax.vmap(lambda k_: se.measure(k_, zero, jnp.zeros(3)))(k)
+    for x, sigma in ((m.p, 0.01), (m.v, 0.02), (m.Theta, 0.003), (m.omega, 0.04), (pa, 0.05)):
+        x = np.asarray(x)
+        np.testing.assert_allclose(x.std(axis=0), sigma, rtol=0.03)
+        assert np.all(np.abs(x.mean(axis=0)) < 4 * sigma / np.sqrt(len(k)))
+        lag1 = np.mean(x[1:] * x[:-1], axis=0) / x.var(axis=0)
+        assert np.all(np.abs(lag1) < 0.03), lag1  # white: no correlation between samples
+    # the channels are independent of each other
+    assert abs(np.corrcoef(np.asarray(m.p[:, 0]), np.asarray(pa[:, 0]))[0, 1]) < 0.03
+    # same key, same draw; another seed, another draw
+    a = se.measure(jnp.array(3), zero, jnp.zeros(3))
+    b = se.measure(jnp.array(3), zero, jnp.zeros(3))
+    c = dataclasses.replace(se, seed=8).measure(jnp.array(3), zero, jnp.zeros(3))
+    assert np.array_equal(np.asarray(a[1]), np.asarray(b[1])) and not np.allclose(np.asarray(a[1]), np.asarray(c[1]))
+
+
+def test_delay_line_returns_the_measurement_of_d_samples_before():
+    d = 3
+    st = lambda x: PlantState(p=jnp.full(3, x), v=jnp.zeros(3), Theta=jnp.zeros(3), omega=jnp.zeros(3))  # noqa: E731
+    line = DelayLine.filled(d + 1, st(0.0), jnp.zeros(3))
+    seen = []
+    for k in range(10):
+        line, plant, p_a = line.push_and_read(jnp.array(k), st(float(k)), jnp.full(3, float(k)))
+        seen.append(float(plant.p[0]))
+        assert float(p_a[0]) == float(plant.p[0])
+    assert seen == [0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    # no delay: the current measurement
+    line = DelayLine.filled(1, st(0.0), jnp.zeros(3))
+    assert float(line.push_and_read(jnp.array(5), st(5.0), jnp.zeros(3))[1].p[0]) == 5.0
+
+
+@pytest.mark.slow
+def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run():
+    sc = scenarios.paper(duration=1.0)
+    ctrl = CompositeBarrier()
+    plain = simulate(dataclasses.replace(sc, control=ControlSettings(rate_hz=200.0)), ctrl)
+    zero = simulate(noisy(sc), ctrl)
+    np.testing.assert_array_equal(plain.signals["p"], zero.signals["p"])
+    np.testing.assert_array_equal(plain.signals["F"], zero.signals["F"])
+    a = simulate(noisy(sc, **TARGET, seed=1), ctrl)
+    b = simulate(noisy(sc, **TARGET, seed=1), ctrl)
+    c = simulate(noisy(sc, **TARGET, seed=2), ctrl)
+    np.testing.assert_array_equal(a.signals["F"], b.signals["F"])
+    assert not np.allclose(a.signals["F"], c.signals["F"])
+    # the saved signals are what the controller saw: measured minus true has the noise's spread
+    err = a.signals["p_a_measured"] - a.signals["p_a"]
+    assert 0.8 * 0.05 < err.std() < 1.2 * 0.05
+    assert np.abs(a.signals["p_measured"] - a.signals["p"]).max() < 6 * 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.study
+def test_attacker_noise_needs_a_slower_observer():
+    """Issue 10's noise at 200 Hz (1 cm, 0.5 deg, 5 cm on the attacker). With the
+    default observer (20 rad/s) the velocity estimate's derivative, which the law feeds
+    forward, is differentiated noise: the run stops with its thrust turned over, safety
+    kept. At 2 rad/s every constraint holds over the 20 s (docs/numerics.md)."""
+    sc = noisy(scenarios.paper(), **TARGET, seed=0)
+    fast = simulate(sc, CompositeBarrier())
+    assert fast.status == "thrust_reversed" and fast.signals["margin_safety"].min() > 0
+    slow = simulate(sc, dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=2.0)))
+    assert slow.ok, slow.message
+    for k in ("safety", "upper", "lower"):
+        assert slow.signals[f"margin_{k}"].min() > 0.05, k
+
+
+def test_sensing_needs_a_rate_and_whole_sample_delays(tmp_path, capsys):
+    sc = scenarios.paper(duration=1.0)
+    with pytest.raises(ScenarioError, match="set \\[control\\] rate_hz"):
+        simulate(dataclasses.replace(sc, sensing=Sensing(sigma_p=0.01)), CompositeBarrier())
+    base = dump_scenario(sc)
+    path = tmp_path / "s.toml"
+    path.write_text(base.replace("[solver]", "[sensing]\nsigma_p = 0.01\n\n[solver]"))
+    assert cli.main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "rate_hz" in err
+    path.write_text(base.replace("[solver]", "[control]\nrate_hz = 200.0\n\n[sensing]\ndelay_s = 0.0012\n\n[solver]"))
+    assert cli.main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "delay_s" in err and "0.005 s" in err
+    path.write_text(base.replace("[solver]", "[control]\nrate_hz = 200.0\n\n[sensing]\nsigma_p = -1.0\n\n[solver]"))
+    assert cli.main(["scenario", "check", str(path)]) == 2
+    assert "sigma_p" in capsys.readouterr().err
+
+
+def test_sensing_table_round_trips(tmp_path):
+    sc = noisy(scenarios.paper(duration=1.0), **TARGET, seed=11, delay_samples=2)
+    text = dump_scenario(sc)
+    assert "[sensing]" in text and "delay_s = 0.01" in text and "seed = 11" in text
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    back = load_scenario(path)
+    assert back.sensing.delay_samples == 2 and int(back.sensing.seed) == 11
+    assert float(back.sensing.sigma_p_a) == 0.05
+    assert dump_scenario(back) == text
