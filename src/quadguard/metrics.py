@@ -54,12 +54,27 @@ def saturation(result: SimulationResult) -> dict[str, Any]:
             "min_demanded": _f(F.min()),
         }
     }
+    if plant.rotors is not None:
+        # with a rotor model the delivered wrench also lags the command: saturation is
+        # a rotor command outside [0, T_max], and F_max, tau_max are not used
+        out["thrust"]["limit"] = None
+        out["thrust"]["time_saturated_s"] = None
+        out["rotors"] = {
+            "layout": plant.rotors.layout,
+            "T_max": _f(float(plant.rotors.T_max)),
+            "time_constant_s": _f(float(plant.rotors.time_constant)),
+            "time_saturated_s": float(np.count_nonzero(S["rotor_saturated"] > 0) * dt),
+            "peak_rotor_thrust": _f(S["rotor_thrust"].max()),
+            "min_rotor_thrust": _f(S["rotor_thrust"].min()),
+        }
     tau, tau_del = np.abs(S["tau"]), np.abs(S["tau_delivered"])
     limits = np.broadcast_to(np.asarray(plant.tau_max, dtype=float), (3,))
     out["torque"] = {
         axis: {
-            "limit": _f(limits[i]),
-            "time_saturated_s": float(np.count_nonzero(tau[:, i] != tau_del[:, i]) * dt),
+            "limit": None if plant.rotors is not None else _f(limits[i]),
+            "time_saturated_s": None
+            if plant.rotors is not None
+            else float(np.count_nonzero(tau[:, i] != tau_del[:, i]) * dt),
             "peak_demanded": _f(tau[:, i].max()),
             "peak_delivered": _f(tau_del[:, i].max()),
         }

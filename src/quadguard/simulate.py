@@ -65,6 +65,7 @@ class ClosedLoopState(eqx.Module):
     plant: PlantState
     p_a: Float[Array, "3"]
     controller: PyTree
+    rotors: Float[Array, "4"] | None = None  # rotor thrusts, N (with a rotor model)
 
 
 def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopState:
@@ -72,19 +73,31 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     scenario, controller = args
     out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
     plant = scenario.plant
-    F, tau = plant.actuate(out.F, out.tau)
+    if plant.rotors is None:
+        F, tau = plant.actuate(out.F, out.tau)
+        rotors_dot = None
+    else:  # allocation, per-rotor limits, motor lag (quadguard.model.rotors)
+        F, tau = plant.rotors.wrench(y.rotors)
+        rotors_dot = plant.rotors.lag(y.rotors, plant.rotors.command(out.F, out.tau))
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
     p_a_dot = scenario.attacker.velocity(y.plant.p - y.p_a)
-    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot)
+    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot, rotors=rotors_dot)
 
 
 def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedLoopState:
+    """The state at t = 0. With a rotor model the rotors start at the thrusts that the
+    first command asks (trimmed, as a vehicle that is already flying)."""
     ic = scenario.initial
-    return ClosedLoopState(
+    y = ClosedLoopState(
         plant=PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0),
         p_a=scenario.attacker.p_a0,
         controller=controller.init(scenario),
     )
+    rotors = scenario.plant.rotors
+    if rotors is None:
+        return y
+    out = controller(jnp.asarray(0.0), y.plant, y.p_a, y.controller, scenario.knowledge)
+    return dataclasses.replace(y, rotors=rotors.command(out.F, out.tau))
 
 
 def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractController) -> dict:
@@ -239,11 +252,17 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     n_flags = len(MARGIN_NAMES) + 2
 
     def held(t, z, args):
-        ps, p_a = z
+        ps, p_a, T = z
         F, tau = args
+        if plant.rotors is None:
+            T_dot = None
+        else:  # the held command is the rotors' command; they lag behind it
+            T_dot = plant.rotors.lag(T, plant.rotors.command(F, tau))
+            F, tau = plant.rotors.wrench(T)
         return (
             plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t)),
             attacker.velocity(ps.p - p_a),
+            T_dot,
         )
 
     term = diffrax.ODETerm(held)
@@ -264,15 +283,15 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         stop = alive & jnp.any(flags)
         mask = jnp.where(stop, flags, mask)
         alive = alive & ~stop
-        F, tau = plant.actuate(out.F, out.tau)
+        held_cmd = (out.F, out.tau) if plant.rotors is not None else plant.actuate(out.F, out.tau)
         sol = diffrax.diffeqsolve(
-            term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a), args=(F, tau),
+            term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a, y.rotors), args=held_cmd,
             stepsize_controller=diffrax.StepTo(t + grid), saveat=diffrax.SaveAt(t1=True),
             max_steps=control.substeps,
         )
-        ps, p_a = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
+        ps, p_a, rotors = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
         ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
-        nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl)
+        nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl, rotors=rotors)
         y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
         return (y, k + alive.astype(k.dtype), alive, mask, line), (seen_plant, seen_p_a)
 
@@ -339,7 +358,11 @@ def outputs(
     out = controller(t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
-    F_delivered, tau_delivered = scenario.plant.actuate(out.F, out.tau)
+    rotors = scenario.plant.rotors
+    if rotors is None:
+        F_delivered, tau_delivered = scenario.plant.actuate(out.F, out.tau)
+    else:
+        F_delivered, tau_delivered = rotors.wrench(y.rotors)
     sig = {
         "p": y.plant.p,
         "v": y.plant.v,
@@ -366,6 +389,11 @@ def outputs(
     }
     if scenario.obstacles:
         sig["obstacle_clearance"] = jnp.stack([c.clearance(y.plant.p) for c in scenario.obstacles])
+    if rotors is not None:
+        sig["rotor_thrust"] = y.rotors
+        sig["rotor_command"] = rotors.command(out.F, out.tau)
+        unclipped = jnp.linalg.solve(rotors.allocation(), jnp.concatenate([out.F[None], out.tau]))
+        sig["rotor_saturated"] = jnp.any((unclipped < 0.0) | (unclipped > rotors.T_max)).astype(jnp.float64)
     if measured is not None:
         sig["p_measured"] = seen_plant.p
         sig["Theta_measured"] = seen_plant.Theta

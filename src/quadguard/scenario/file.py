@@ -40,7 +40,7 @@ import typing
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +50,7 @@ from pydantic_core import PydanticCustomError
 
 from quadguard.model.attacker import PaperAttackerLaw, PursuitAttackerLaw
 from quadguard.model.disturbances import CosineDisturbance, ZeroDisturbance
+from quadguard.model.rotors import Rotors
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
 from quadguard.scenario import builtin
 from quadguard.scenario.expr import (
@@ -173,6 +174,17 @@ class MissionTable(_Table):
     eps: Positive
 
 
+class RotorsTable(_Table):
+    """``[plant.rotors]``: four rotors with allocation, motor lag and per-rotor limits
+    (replaces ``F_max`` and ``tau_max``)."""
+
+    layout: Literal["x", "+"] = "x"
+    arm: Positive
+    k_tau: Positive
+    time_constant: Positive
+    T_max: Positive
+
+
 class PlantTable(_Table):
     """``[plant]``: the true vehicle."""
 
@@ -191,6 +203,16 @@ class PlantTable(_Table):
         float | list[Annotated[float, Field(gt=0, allow_inf_nan=False)]] | None,
         Field(description="the torque limit, N m: a finite number > 0, or a list of 3 (roll, pitch, yaw)"),
     ] = None
+    rotors: RotorsTable | None = None
+
+    @model_validator(mode="after")
+    def _one_actuator_model(self):
+        if self.rotors is not None and (self.F_max is not None or self.tau_max is not None):
+            _fail(
+                "plant has both [plant.rotors] and F_max / tau_max",
+                "one actuator model: the rotors' T_max replaces F_max and tau_max (remove them)",
+            )
+        return self
 
     @field_validator("tau_max")
     @classmethod
@@ -638,6 +660,7 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
             N2=fns["N2"],
             F_max=float("inf") if pl.F_max is None else pl.F_max,
             tau_max=float("inf") if pl.tau_max is None else arr(pl.tau_max),
+            rotors=None if pl.rotors is None else Rotors(**pl.rotors.model_dump()),
         ),
         attacker=Attacker(law=fns["v_a"], p_a0=arr(at.p_a0)),
         design=Design(
@@ -862,6 +885,23 @@ def _limit_lines(pl) -> list[str]:
     return out
 
 
+def _rotor_lines(pl) -> list[str]:
+    """The ``[plant.rotors]`` table (none without a rotor model)."""
+    r = pl.rotors
+    if r is None:
+        return []
+    f = _toml_float
+    return [
+        "",
+        "[plant.rotors]  # allocation, motor lag, per-rotor limits (unknown to the controller)",
+        f"layout = {_toml_str(r.layout)}",
+        f"arm = {f(r.arm, 'plant.rotors.arm')}  # m",
+        f"k_tau = {f(r.k_tau, 'plant.rotors.k_tau')}  # yaw moment per N of thrust, m",
+        f"time_constant = {f(r.time_constant, 'plant.rotors.time_constant')}  # motor lag, s",
+        f"T_max = {f(r.T_max, 'plant.rotors.T_max')}  # thrust of one rotor, N",
+    ]
+
+
 def _toml_strs(texts) -> str:
     return "[" + ", ".join(_toml_str(t) for t in texts) + "]"
 
@@ -984,6 +1024,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         f"N1 = {_toml_strs(_sources(pl.N1, 'plant.N1', 3))}  # force disturbance N_1(t), N",
         f"N2 = {_toml_strs(_sources(pl.N2, 'plant.N2', 3))}  # torque disturbance N_2(t), N m",
         *_limit_lines(pl),
+        *_rotor_lines(pl),
         "",
         "[attacker]  # p_a' = v_a(Z_a), Z_a = p - p_a = (Z_x, Z_y, Z_z), d_a = |Z_a|; unknown to the controller",
         f"v_a = {_toml_strs(_sources(at.law, 'attacker.v_a', 3))}",

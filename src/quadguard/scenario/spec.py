@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
+from quadguard.model.rotors import Rotors
 from quadguard.model.sensing import Sensing
 from quadguard.scenario.rbf import RBFNetwork
 
@@ -82,9 +83,11 @@ class Plant(eqx.Module):
     N2: Callable[[Scalar], Vec3]  # torque disturbance N_2(t), N m (unknown)
     F_max: Scalar = eqx.field(converter=_f64, default=float("inf"))  # thrust limit, N
     tau_max: Vec3 = eqx.field(converter=_vec3, default=float("inf"))  # torque limits, N m
+    rotors: Rotors | None = None  # four rotors with lag and limits; replaces F_max, tau_max
 
     def actuate(self, F: Scalar, tau: Vec3) -> tuple[Scalar, Vec3]:
-        """What the actuators deliver for the commanded thrust and torques."""
+        """What the actuators deliver for the commanded thrust and torques (without a
+        rotor model; with one, what they deliver is ``rotors.wrench`` of the rotor state)."""
         return jnp.clip(F, 0.0, self.F_max), jnp.clip(tau, -self.tau_max, self.tau_max)
 
 

@@ -37,7 +37,12 @@ def print_summary_table(summary: dict, console=None) -> None:
         ("final |sdot - v_d|", summary["final_speed_error"]),
         ("final thrust F (N)", summary["final_thrust"]),
         ("peak thrust demanded / delivered (N)", _pair(summary["peak_thrust"], summary["peak_thrust_delivered"])),
-        ("thrust limit F_max (N), time saturated (s)", _pair(sat["limit"], sat["time_saturated_s"])),
+        ("thrust limit F_max (N), time saturated (s)", _pair(sat["limit"], sat["time_saturated_s"]))
+        if "rotors" not in summary["saturation"]
+        else (
+            f"rotors ({summary['saturation']['rotors']['layout']}): T_max (N), time saturated (s)",
+            _pair(summary["saturation"]["rotors"]["T_max"], summary["saturation"]["rotors"]["time_saturated_s"]),
+        ),
         ("min u_3 (N)", summary.get("min_u3")),
         ("max attitude error, 2nd half (rad)", summary["max_attitude_error_last_half"]),
         ("least room the constraints left (m)", summary["admissible_room"]["min_margin"]),
