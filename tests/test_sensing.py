@@ -132,3 +132,19 @@ def test_sensing_table_round_trips(tmp_path):
     assert back.sensing.delay_samples == 2 and int(back.sensing.seed) == 11
     assert float(back.sensing.sigma_p_a) == 0.05
     assert dump_scenario(back) == text
+
+
+def test_each_sweep_run_sees_its_own_noise():
+    from quadguard.study.sweep.params import with_run_noise
+
+    sc = noisy(scenarios.paper(duration=1.0), **TARGET, seed=5)
+    seeds = [int(with_run_noise(sc, i).sensing.seed) for i in range(50)]
+    assert len(set(seeds)) == 50  # independent streams, one per run
+    assert int(with_run_noise(sc, 7).sensing.seed) == seeds[7]  # reproducible from (seed, index)
+    other = noisy(scenarios.paper(duration=1.0), **TARGET, seed=6)
+    assert int(with_run_noise(other, 7).sensing.seed) != seeds[7]
+    plain = scenarios.paper(duration=1.0)
+    assert with_run_noise(plain, 3) is plain
+    # traceable: a batch folds its run indices in under vmap
+    batch = jax.vmap(lambda i: with_run_noise(sc, i).sensing.seed)(jnp.arange(4))
+    assert [int(x) for x in batch] == seeds[:4]

@@ -24,7 +24,7 @@ from quadguard.control.barrier import geometry
 from quadguard.control.base import AbstractController
 from quadguard.scenario.spec import Scenario
 from quadguard.simulate import MARGIN_NAMES, outputs, solve
-from quadguard.study.sweep.params import VarySpec, apply_all
+from quadguard.study.sweep.params import VarySpec, apply_all, with_run_noise
 
 #: metric name -> meaning (the columns of runs.parquet after the drawn parameters)
 METRICS = {
@@ -177,9 +177,9 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
     return out
 
 
-def run_metrics(values, base: Scenario, controller: AbstractController, specs: tuple[VarySpec, ...]):
-    """One run: apply the drawn ``values`` to ``base``, integrate, reduce."""
-    scenario = apply_all(base, specs, values)
+def run_metrics(values, base: Scenario, controller: AbstractController, specs: tuple[VarySpec, ...], run_index=0):
+    """One run: apply the drawn ``values`` to ``base`` (and its own sensor noise), integrate, reduce."""
+    scenario = with_run_noise(apply_all(base, specs, values), run_index)
     raw = solve(scenario, controller)
     out = reduce_solution(scenario, controller, raw)
     out.update(initial_margins(scenario))
@@ -189,15 +189,15 @@ def run_metrics(values, base: Scenario, controller: AbstractController, specs: t
 def make_batch_fn(base: Scenario, controller: AbstractController, specs: tuple[VarySpec, ...]):
     """The jitted, vmapped :func:`run_metrics` of one sweep configuration.
 
-    ``fn(run_index, values)``: ``run_index`` (shape ``(B,)``) only fixes the batch size
-    (a sweep with nothing varied still has one); ``values`` holds one array per spec
+    ``fn(run_index, values)``: ``run_index`` (shape ``(B,)``) fixes the batch size (a
+    sweep with nothing varied still has one) and each run's sensor noise; ``values`` holds one array per spec
     with leading axis ``B``. The base scenario and the controller are closed over, so
     jit's cache serves every chunk of the same size with one compilation; keep the
     returned function (see :func:`quadguard.study.sweep.runner.batch_fn`) to reuse it.
     """
 
     def batch(run_index, values):
-        return jax.vmap(lambda i, v: run_metrics(v, base, controller, specs))(run_index, values)
+        return jax.vmap(lambda i, v: run_metrics(v, base, controller, specs, i))(run_index, values)
 
     return eqx.filter_jit(batch)
 

@@ -434,6 +434,17 @@ def apply_all(scenario, specs: list[VarySpec], values) -> Any:
     return scenario
 
 
+def with_run_noise(scenario, run_index) -> Any:
+    """Run ``run_index``'s own sensor noise: the scenario's ``sensing.seed`` folded with
+    the run index, so that the runs of a sweep see independent noise, each reproducible
+    from the file's seed and its index (a scenario without sensing is returned as is)."""
+    if scenario.sensing is None:
+        return scenario
+    key = jax.random.fold_in(jax.random.PRNGKey(scenario.sensing.seed), jnp.asarray(run_index, dtype=jnp.uint32))
+    seed = jax.random.bits(key, (), dtype=jnp.uint32)
+    return eqx.tree_at(lambda s: s.sensing.seed, scenario, seed)
+
+
 def value_columns(specs: list[VarySpec], values: list[np.ndarray]) -> dict[str, np.ndarray]:
     """Table columns (one per selected element) of sampled values."""
     cols = {}
@@ -450,6 +461,7 @@ __all__ = [
     "SweepSpecError",
     "VarySpec",
     "apply_all",
+    "with_run_noise",
     "check_unique",
     "parse_distribution",
     "parse_vary",

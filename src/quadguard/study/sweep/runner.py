@@ -586,12 +586,12 @@ def finalize(
 
 def run_scenario(prep: Prepared, i: int):
     """The scenario of run ``i`` (its parameters re-drawn from the seed)."""
-    from quadguard.study.sweep.params import apply_all, sample
+    from quadguard.study.sweep.params import apply_all, sample, with_run_noise
 
     if not (0 <= i < prep.config.n):
         raise SweepError(f"run {i} does not exist; this sweep has runs 0 to {prep.config.n - 1}")
     values = sample(list(prep.specs), prep.config.seed, np.array([i]))
-    return apply_all(prep.scenario, list(prep.specs), [v[0] for v in values])
+    return with_run_noise(apply_all(prep.scenario, list(prep.specs), [v[0] for v in values]), i)
 
 
 def simulate_run(prep: Prepared, i: int):
