@@ -146,7 +146,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
 
     Continuous-time control (the default), or sampled-data control when
     ``scenario.control.rate_hz`` is set (:func:`solve_sampled`)."""
-    check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing)  # static
+    check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing, scenario.wind)  # static
     if scenario.control.rate_hz is not None:
         return solve_sampled(scenario, controller)
     settings = scenario.solver
@@ -243,7 +243,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     instant that sees one, and keeps that state. The saved grid falls on sample
     instants (``check_control``)."""
     control, settings = scenario.control, scenario.solver
-    check_control(control, scenario.duration, settings.save_dt, scenario.sensing)  # static: raises while tracing
+    check_control(control, scenario.duration, settings.save_dt, scenario.sensing, scenario.wind)  # static: raises while tracing
     T = 1.0 / control.rate_hz
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
@@ -251,16 +251,21 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     knowledge, plant, attacker = scenario.knowledge, scenario.plant, scenario.attacker
     n_flags = len(MARGIN_NAMES) + 2
 
+    wind = scenario.wind
+    if wind is not None:
+        Phi_w, Lq_w, C_w = wind.discretise(T)
+
     def held(t, z, args):
         ps, p_a, T = z
-        F, tau = args
+        F, tau, gust = args
+        N1 = plant.N1(t) if wind is None else plant.N1(t) + wind.drag_force(ps.v, gust)
         if plant.rotors is None:
             T_dot = None
         else:  # the held command is the rotors' command; they lag behind it
             T_dot = plant.rotors.lag(T, plant.rotors.command(F, tau))
             F, tau = plant.rotors.wrench(T)
         return (
-            plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t)),
+            plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, N1, plant.N2(t)),
             attacker.velocity(ps.p - p_a),
             T_dot,
         )
@@ -272,7 +277,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     sensing = scenario.sensing
 
     def sample(carry, _):
-        y, k, alive, mask, line = carry
+        y, k, alive, mask, line, xw = carry
         t = k * T
         if sensing is None:
             seen_plant, seen_p_a = y.plant, y.p_a
@@ -285,7 +290,8 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         alive = alive & ~stop
         held_cmd = (out.F, out.tau) if plant.rotors is not None else plant.actuate(out.F, out.tau)
         sol = diffrax.diffeqsolve(
-            term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a, y.rotors), args=held_cmd,
+            term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a, y.rotors),
+            args=(*held_cmd, None if wind is None else C_w @ xw),
             stepsize_controller=diffrax.StepTo(t + grid), saveat=diffrax.SaveAt(t1=True),
             max_steps=control.substeps,
         )
@@ -293,7 +299,9 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
         nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl, rotors=rotors)
         y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
-        return (y, k + alive.astype(k.dtype), alive, mask, line), (seen_plant, seen_p_a)
+        if wind is not None:  # the turbulence filters' exact step, driven by sample k's draw
+            xw = Phi_w @ xw + Lq_w @ jax.random.normal(wind.key(k), (5,), dtype=jnp.float64)
+        return (y, k + alive.astype(k.dtype), alive, mask, line, xw), (seen_plant, seen_p_a)
 
     def interval(carry, _):
         carry, seen = jax.lax.scan(sample, carry, None, length=per_save)
@@ -307,8 +315,9 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         line = None
     else:
         line = DelayLine.filled(sensing.delay_samples + 1, *sensing.measure(k0, y0.plant, y0.p_a))
-    start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line)
-    (y_end, k_end, alive, mask, line_end), (ys, t_saved, seen_saved) = jax.lax.scan(
+    xw0 = None if wind is None else wind.stationary_state(wind.key(jnp.uint32(0xFFFFFFFF)), T)  # turbulence at t = 0
+    start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line, xw0)
+    (y_end, k_end, alive, mask, line_end, _), (ys, t_saved, seen_saved) = jax.lax.scan(
         interval, start, None, length=n_save - 1
     )
     # a run that stops mid-interval: its end state is checked once more at t_end (a stop

@@ -79,6 +79,7 @@ from quadguard.scenario.spec import (
     Scenario,
     Sensing,
     SolverName,
+    Wind,
     SolverSettings,
     check_control,
     control_problem,
@@ -376,6 +377,44 @@ class SensingTable(_Table):
     seed: Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")] = 0
 
 
+class WindTable(_Table):
+    """``[wind]``: steady wind plus Dryden turbulence through a drag force; needs ``[control] rate_hz``.
+
+    The turbulence is given by ``intensity`` (and ``altitude_m``), MIL-F-8785C, or by its
+    six parameters; not both."""
+
+    intensity: Literal["none", "light", "moderate", "severe"] | None = None
+    altitude_m: Positive = 10.0
+    sigma_u: NonNegative | None = None
+    sigma_v: NonNegative | None = None
+    sigma_w: NonNegative | None = None
+    L_u: Positive | None = None
+    L_v: Positive | None = None
+    L_w: Positive | None = None
+    steady: Annotated[list[Finite], Field(min_length=3, max_length=3, description="a list of 3 finite numbers, m/s")] = [0.0, 0.0, 0.0]
+    airspeed: Positive = 2.0
+    drag: NonNegative = 0.25
+    seed: Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")] = 0
+
+    @model_validator(mode="after")
+    def _one_turbulence(self):
+        explicit = [k for k in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w") if getattr(self, k) is not None]
+        if self.intensity is not None and explicit:
+            _fail(f"wind has both intensity and {', '.join(explicit)}", "either intensity (with altitude_m) or the six sigma_*, L_*")
+        if explicit and len(explicit) != 6:
+            missing = sorted(set(("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w")) - set(explicit))
+            _fail(f"wind gives {', '.join(explicit)} but not {', '.join(missing)}", "all six of sigma_u, sigma_v, sigma_w, L_u, L_v, L_w")
+        return self
+
+    def build(self) -> Wind:
+        common = dict(steady=self.steady, airspeed=self.airspeed, drag=self.drag, seed=self.seed)
+        if self.intensity not in (None, "none"):
+            return Wind.dryden(self.intensity, self.altitude_m, **common)
+        if self.sigma_u is not None:
+            return Wind(**{k: getattr(self, k) for k in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w")}, **common)
+        return Wind(**common)
+
+
 class CylinderTable(_Table):
     """``[[obstacles]]``: a vertical cylinder (drawn in figures, reported as clearance)."""
 
@@ -406,6 +445,7 @@ class ScenarioTable(_Table):
     solver: SolverTable = SolverTable()
     control: ControlTable = ControlTable()
     sensing: SensingTable | None = None
+    wind: WindTable | None = None
     obstacles: Annotated[list[CylinderTable], Field(max_length=MAX_OBSTACLES)] = []
     sweep: Annotated[dict[str, Any] | None, Field(description="a table of PATH = distribution string")] = None
 
@@ -438,7 +478,8 @@ class ScenarioTable(_Table):
                 f"at most {MAX_SAVE_POINTS} saved points (raise solver.save_dt or shorten the run)",
             )
         sensing = None if self.sensing is None else Sensing()
-        problem = control_problem(ControlSettings(**self.control.model_dump()), self.duration, self.solver.save_dt, sensing)
+        wind = None if self.wind is None else Wind()
+        problem = control_problem(ControlSettings(**self.control.model_dump()), self.duration, self.solver.save_dt, sensing, wind)
         if problem is not None:
             _fail(*problem)
         if self.sensing is not None:
@@ -685,6 +726,7 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
         duration=float(table.duration),
         solver=SolverSettings(**so.model_dump()),
         control=ControlSettings(**table.control.model_dump()),
+        wind=None if table.wind is None else table.wind.build(),
         sensing=None
         if table.sensing is None
         else Sensing(
@@ -1088,6 +1130,15 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
             L.append(f"{name} = {f(getattr(se, name), 'sensing.' + name)}")
         L.append(f"delay_s = {f(se.delay_samples / sc.control.rate_hz, 'sensing.delay_s')}")
         L.append(f"seed = {int(se.seed)}")
+    if sc.wind is not None:
+        w = sc.wind
+        L += ["", "[wind]  # steady wind + Dryden turbulence (MIL-F-8785C) through the drag -drag (v - w)"]
+        for name in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w"):
+            L.append(f"{name} = {f(getattr(w, name), 'wind.' + name)}")
+        L.append(f"steady = {_toml_vec(w.steady, 'wind.steady', (3,))}  # m/s")
+        L.append(f"airspeed = {f(w.airspeed, 'wind.airspeed')}  # m/s, of the frozen-field hypothesis")
+        L.append(f"drag = {f(w.drag, 'wind.drag')}  # N s/m")
+        L.append(f"seed = {int(w.seed)}")
     for i, c in enumerate(sc.obstacles):
         w = f"obstacles[{i}]"
         L += [
@@ -1170,7 +1221,7 @@ def load(name_or_path: str | Path, duration: float | None = None, rate_hz: float
         sc = dataclasses.replace(sc, duration=float(duration))
     if rate_hz is not None:
         sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, rate_hz=float(rate_hz)))
-    check_control(sc.control, sc.duration, sc.solver.save_dt, sc.sensing)
+    check_control(sc.control, sc.duration, sc.solver.save_dt, sc.sensing, sc.wind)
     return sc
 
 

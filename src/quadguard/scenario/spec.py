@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
 from quadguard.model.rotors import Rotors
 from quadguard.model.sensing import Sensing
+from quadguard.model.wind import Wind
 from quadguard.scenario.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
@@ -224,7 +225,7 @@ class ControlSettings(eqx.Module):
 
 
 def control_problem(
-    control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None
+    control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None, wind: Wind | None = None
 ) -> tuple[str, str] | None:
     """``(problem, what is allowed)`` if the sampling does not fit the horizon (the saved
     grid must fall on sample instants), or sensing is asked of a continuous controller,
@@ -232,6 +233,8 @@ def control_problem(
     if control.rate_hz is None:
         if sensing is not None:
             return "sensing (noise, delay) is set but the controller is continuous", "set [control] rate_hz (or --rate-hz): a measurement is taken at each sample"
+        if wind is not None:
+            return "wind is set but the controller is continuous", "set [control] rate_hz (or --rate-hz): the turbulence is drawn at each sample"
         return None
     rate = control.rate_hz
     if not (rate > 0 and np.isfinite(rate)):
@@ -252,9 +255,11 @@ def control_problem(
     return None
 
 
-def check_control(control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None) -> None:
+def check_control(
+    control: ControlSettings, duration: float, save_dt: float, sensing: Sensing | None = None, wind: Wind | None = None
+) -> None:
     """Raise :class:`ScenarioError` (one line) if :func:`control_problem` finds one."""
-    problem = control_problem(control, duration, save_dt, sensing)
+    problem = control_problem(control, duration, save_dt, sensing, wind)
     if problem is not None:
         raise ScenarioError(f"{problem[0]}; allowed: {problem[1]}")
 
@@ -295,6 +300,7 @@ class Scenario(eqx.Module):
     obstacles: tuple[Cylinder, ...] = ()
     control: ControlSettings = ControlSettings()
     sensing: Sensing | None = None  # measurement noise and delay (sampled-data control only)
+    wind: Wind | None = None  # steady wind + Dryden turbulence through drag (sampled-data control only)
     description: str = eqx.field(static=True, default="")
 
     @property
@@ -412,6 +418,7 @@ __all__ = [
     "PositionGains",
     "Scenario",
     "Sensing",
+    "Wind",
     "SolverSettings",
     "check_control",
     "control_problem",
