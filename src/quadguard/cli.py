@@ -19,7 +19,12 @@ from quadguard.study.options import add_controller_options, add_scenario_options
 from quadguard.study.run import run_and_write
 
 #: modules that register further subcommands
-SUBCOMMAND_MODULES = ("quadguard.study.compare", "quadguard.scenario.file", "quadguard.study.sweep.runner")
+SUBCOMMAND_MODULES = (
+    "quadguard.study.compare",
+    "quadguard.scenario.file",
+    "quadguard.study.sweep.runner",
+    "quadguard.study.envelope",
+)
 
 
 def _cmd_run(args) -> int:
