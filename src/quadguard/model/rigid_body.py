@@ -50,6 +50,11 @@ class PlantState(eqx.Module):
     omega: Vec3  # body rates, rad/s
 
 
+def f64(x):
+    """``x`` as a float64 array: the converter of every physical field of the models."""
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
 def skew(v: Vec3) -> Mat3:
     """Cross-product operator S(v): ``skew(a) @ b == cross(a, b)``."""
     return jnp.array(

@@ -24,15 +24,13 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from quadguard.model.rigid_body import f64
+
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
 Vec4 = Float[Array, "4"]
 
 Layout = Literal["x", "+"]
-
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
 
 
 class Rotors(eqx.Module):
@@ -46,10 +44,10 @@ class Rotors(eqx.Module):
     """
 
     layout: Layout = eqx.field(static=True)
-    arm: Scalar = eqx.field(converter=_f64)
-    k_tau: Scalar = eqx.field(converter=_f64)
-    time_constant: Scalar = eqx.field(converter=_f64)
-    T_max: Scalar = eqx.field(converter=_f64)
+    arm: Scalar = eqx.field(converter=f64)
+    k_tau: Scalar = eqx.field(converter=f64)
+    time_constant: Scalar = eqx.field(converter=f64)
+    T_max: Scalar = eqx.field(converter=f64)
 
     def positions(self) -> tuple[Vec4, Vec4, Vec4]:
         """``(x_i, y_i, s_i)`` of the four rotors."""

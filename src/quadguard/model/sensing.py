@@ -15,14 +15,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from quadguard.model.rigid_body import PlantState
+from quadguard.model.rigid_body import PlantState, f64
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
-
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
 
 
 class Sensing(eqx.Module):
@@ -39,11 +35,11 @@ class Sensing(eqx.Module):
         seed: the PRNG seed of the noise.
     """
 
-    sigma_p: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_v: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_Theta: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_omega: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_p_a: Scalar = eqx.field(converter=_f64, default=0.0)
+    sigma_p: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_v: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_Theta: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_omega: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_p_a: Scalar = eqx.field(converter=f64, default=0.0)
     delay_samples: int = eqx.field(static=True, default=0)
     seed: Int[Array, ""] = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.uint32), default=0)
 

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 from jax.scipy.linalg import expm
 from jaxtyping import Array, Float
 
+from quadguard.model.rigid_body import f64
+
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
 
@@ -40,10 +42,6 @@ KNOT = 0.514444  # m/s
 FOOT = 0.3048  # m
 #: W20 of MIL-F-8785C, knots
 W20_KNOTS = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
-
-
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
 
 
 def dryden_low_altitude(intensity: str, altitude_m: float) -> dict[str, float]:
@@ -69,15 +67,15 @@ class Wind(eqx.Module):
     seed: PRNG seed of the turbulence.
     """
 
-    steady: Vec3 = eqx.field(converter=_f64, default=(0.0, 0.0, 0.0))
-    sigma_u: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_v: Scalar = eqx.field(converter=_f64, default=0.0)
-    sigma_w: Scalar = eqx.field(converter=_f64, default=0.0)
-    L_u: Scalar = eqx.field(converter=_f64, default=1.0)
-    L_v: Scalar = eqx.field(converter=_f64, default=1.0)
-    L_w: Scalar = eqx.field(converter=_f64, default=1.0)
-    airspeed: Scalar = eqx.field(converter=_f64, default=2.0)
-    drag: Scalar = eqx.field(converter=_f64, default=0.25)
+    steady: Vec3 = eqx.field(converter=f64, default=(0.0, 0.0, 0.0))
+    sigma_u: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_v: Scalar = eqx.field(converter=f64, default=0.0)
+    sigma_w: Scalar = eqx.field(converter=f64, default=0.0)
+    L_u: Scalar = eqx.field(converter=f64, default=1.0)
+    L_v: Scalar = eqx.field(converter=f64, default=1.0)
+    L_w: Scalar = eqx.field(converter=f64, default=1.0)
+    airspeed: Scalar = eqx.field(converter=f64, default=2.0)
+    drag: Scalar = eqx.field(converter=f64, default=0.25)
     seed: Array = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.uint32), default=0)
 
     @classmethod

@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
+from quadguard.model.rigid_body import f64
 from quadguard.model.rotors import Rotors
 from quadguard.model.sensing import Sensing
 from quadguard.model.wind import Wind
@@ -41,8 +42,7 @@ from quadguard.scenario.rbf import RBFNetwork
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
 
-def _f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
+_f64 = f64
 
 
 class Mission(eqx.Module):

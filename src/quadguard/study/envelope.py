@@ -200,7 +200,7 @@ def _cmd_envelope(args) -> int:
     enable_compilation_cache()
     console = Console(stderr=True)
     axes = [parse_axis(args.x)] + ([parse_axis(args.y)] if args.y else [])
-    env = run_envelope(
+    run_envelope(
         args.scenario, axes, Path(args.out), n=args.n, seed=args.seed, vary=tuple(args.vary or ()),
         controller=args.controller, variant=args.variant, duration=args.duration, rate_hz=args.rate_hz,
         memory=args.memory, figures=not args.no_figures,
