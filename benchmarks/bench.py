@@ -53,6 +53,15 @@ VARY = (
     "plant.N1.amplitude=uniform(0, 0.3)",
     "plant.N2.amplitude=uniform(0, 0.3)",
 )
+#: the sampled-data sweep of examples/paper-vehicle.toml: starts, and the sensor noise up to issue 10's
+VARY_VEHICLE = (
+    "attacker.p_a0[0]=uniform(0, 2)",
+    "attacker.p_a0[1]=uniform(-2, 0)",
+    "attacker.p_a0[2]=uniform(9, 11)",
+    "sensing.sigma_p=uniform(0, 0.01)",
+    "sensing.sigma_Theta=uniform(0, 0.0087)",
+    "sensing.sigma_p_a=uniform(0, 0.05)",
+)
 TARGETS = {
     "paper_run_wall_s": ("<=", 1.0),
     "paper_run_steps": ("<", 10_000),
@@ -228,14 +237,16 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: floa
     return out
 
 
-def bench_sweep_cli(tmp: Path, env: dict, horizon: float, n: int, tag: str = "") -> dict:
+def bench_sweep_cli(
+    tmp: Path, env: dict, horizon: float, n: int, tag: str = "", scenario: str = "paper", vary: tuple = VARY
+) -> dict:
     """The whole `quadguard sweep` command in a fresh process with a cold cache."""
     cache = tmp / f"cache-sweep{tag}"
     env = {**env, "QUADGUARD_CACHE_DIR": str(cache)}
     out = tmp / f"sweep-1000{tag}"
-    args = ["sweep", "--scenario", "paper", "--duration", str(horizon), "--n", str(n), "--seed", "0",
+    args = ["sweep", "--scenario", scenario, "--duration", str(horizon), "--n", str(n), "--seed", "0",
             "--out", str(out), "--quiet"]
-    for v in VARY:
+    for v in vary:
         args += ["--vary", v]
     child = run_child(cli(*args), env)
     if child["rc"] != 0:
@@ -340,6 +351,14 @@ def main(argv=None) -> int:
         if not args.skip_sweep_T20:
             print(f"sweep of {n_sweep} runs (CLI) at the full {duration:g}-s horizon ...", flush=True)
             s1000_T20 = bench_sweep_cli(tmp, env, duration, n_sweep, tag="-T20")
+        s1000_vehicle = None
+        if not args.skip_sweep_T20:
+            print(f"sweep of {n_sweep} runs of examples/paper-vehicle.toml (200 Hz, rotors, wind, noise) ...", flush=True)
+            vehicle = str(Path(__file__).resolve().parents[1] / "examples" / "paper-vehicle.toml")
+            s1000_vehicle = bench_sweep_cli(
+                tmp, env, duration, n_sweep, tag="-vehicle", scenario=vehicle,
+                vary=VARY_VEHICLE,
+            )
         full = None
         if args.full_horizon_batch > 0:
             print(f"full-horizon sweep at batch {args.full_horizon_batch} ...", flush=True)
@@ -369,9 +388,11 @@ def main(argv=None) -> int:
             "peak_rss_mb": max(self_rss, child_rss),
             "animate_paper_s": anim["wall_s"],
             "sampled_200hz_paper_run_wall_s": samp["paper_run_wall_s"],
+            "sweep_1000_T20_vehicle_200hz_wall_s": None if s1000_vehicle is None else s1000_vehicle["wall_s"],
             "sampled_200hz_sweep_speedup": samp["speedup"],
             "details": {
                 "sampled_200hz": samp,
+                "sweep_1000_T20_vehicle_200hz": s1000_vehicle,
                 "animate": anim,
                 "compile": comp,
                 "compile_EQX_ON_ERROR_nan": comp_nan,
@@ -462,6 +483,9 @@ def print_table(r: dict) -> None:
         t.add_row("  -> 1000 runs at 20 s (extrapolated, s)", f"{full['implied_1000_run_wall_s_extrapolated']:.3g}", "")
     s = r["details"]["sampled_200hz"]
     row("paper run at 200 Hz, output held: wall after compile (s)", "sampled_200hz_paper_run_wall_s")
+    if r.get("sweep_1000_T20_vehicle_200hz_wall_s") is not None:
+        row(f"sweep of {r['sweep_n']} runs, paper-vehicle (200 Hz, rotors, wind, noise), 20 s (s)",
+            "sweep_1000_T20_vehicle_200hz_wall_s")
     t.add_row(f"  sweep runs/s at batch {s['batch']}, 20 s: 200 Hz / adaptive",
               f"{s['sampled_runs_per_s']:.3g} / {s['adaptive_runs_per_s']:.3g} (x{s['speedup']:.2f})", "")
     row("peak RSS (MB)", "peak_rss_mb", "{:.0f}")
