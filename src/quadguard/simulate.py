@@ -256,18 +256,18 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         Phi_w, Lq_w, C_w = wind.discretise(T)
 
     def held(t, z, args):
-        ps, p_a, T = z
-        F, tau, gust = args
+        ps, p_a, thrusts = z  # plant, attacker, rotor thrusts (None without rotors)
+        F, tau, gust = args  # the held command and the held gust
         N1 = plant.N1(t) if wind is None else plant.N1(t) + wind.drag_force(ps.v, gust)
         if plant.rotors is None:
-            T_dot = None
+            thrusts_dot = None
         else:  # the held command is the rotors' command; they lag behind it
-            T_dot = plant.rotors.lag(T, plant.rotors.command(F, tau))
-            F, tau = plant.rotors.wrench(T)
+            thrusts_dot = plant.rotors.lag(thrusts, plant.rotors.command(F, tau))
+            F, tau = plant.rotors.wrench(thrusts)
         return (
             plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, N1, plant.N2(t)),
             attacker.velocity(ps.p - p_a),
-            T_dot,
+            thrusts_dot,
         )
 
     term = diffrax.ODETerm(held)
