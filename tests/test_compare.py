@@ -133,3 +133,6 @@ def test_cli_compare(tmp_path, capsys):
     assert (tmp_path / "potential_field" / "summary.json").is_file()
     assert "| metric |" in capsys.readouterr().out
     assert cli.main(["compare", "--controllers", "nope", "--out", str(tmp_path)]) == 2
+    # every simulating command takes --rate-hz, and refuses a bad one on one line
+    assert cli.main(["compare", "--rate-hz", "30", "--out", str(tmp_path)]) == 2
+    assert "whole multiple" in capsys.readouterr().err

@@ -525,6 +525,12 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--duration", type=float, default=None, help="horizon in s (default: each scenario's)")
     p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help="sampled-data control at this rate, output held (default: each scenario's [control], else continuous)",
+    )
+    p.add_argument(
         "--controllers",
         nargs="+",
         default=list(DEFAULT_CONTROLLERS),
