@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +24,7 @@ from quadguard.model.rigid_body import PlantState
 from quadguard.model.sensing import DelayLine, Sensing
 from quadguard.scenario.file import dump_scenario, load_scenario
 from quadguard.scenario.spec import ControlSettings
-from quadguard.simulate import simulate
+from quadguard.simulate import simulate, solve, to_result
 
 #: the noise of issue 10's target: 1 cm, 0.5 degree, 5 cm on the attacker
 TARGET = dict(sigma_p=0.01, sigma_Theta=np.deg2rad(0.5), sigma_p_a=0.05)
@@ -76,11 +77,12 @@ def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run():
     zero = simulate(noisy(sc), ctrl)
     np.testing.assert_array_equal(plain.signals["p"], zero.signals["p"])
     np.testing.assert_array_equal(plain.signals["F"], zero.signals["F"])
-    a = simulate(noisy(sc, **TARGET, seed=1), ctrl)
-    b = simulate(noisy(sc, **TARGET, seed=1), ctrl)
-    c = simulate(noisy(sc, **TARGET, seed=2), ctrl)
-    np.testing.assert_array_equal(a.signals["F"], b.signals["F"])
-    assert not np.allclose(a.signals["F"], c.signals["F"])
+    # the seed is an array leaf: one compiled loop serves every seed
+    run = eqx.filter_jit(solve)
+    raws = [run(noisy(sc, **TARGET, seed=s), ctrl) for s in (1, 1, 2)]
+    np.testing.assert_array_equal(np.asarray(raws[0].ys.plant.p), np.asarray(raws[1].ys.plant.p))
+    assert not np.allclose(np.asarray(raws[0].ys.plant.p), np.asarray(raws[2].ys.plant.p))
+    a = to_result(raws[0], noisy(sc, **TARGET, seed=1), ctrl)
     # the saved signals are what the controller saw: measured minus true has the noise's spread
     err = a.signals["p_a_measured"] - a.signals["p_a"]
     assert 0.8 * 0.05 < err.std() < 1.2 * 0.05
