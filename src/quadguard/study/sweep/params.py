@@ -57,6 +57,14 @@ DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "choice": None, "gr
 _SEGMENT = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:\[(?P<index>[^\]]*)\])?$")
 
 
+#: the optional scenario tables a path may need, and how to add them
+_OPTIONAL_TABLES = {
+    "sensing": "[sensing], with [control] rate_hz",
+    "wind": "[wind], with [control] rate_hz",
+    "plant.rotors": "[plant.rotors]",
+}
+
+
 class SweepSpecError(QuadguardError, ValueError):
     """A ``--vary`` spec (its path or its distribution) is malformed."""
 
@@ -268,6 +276,11 @@ def resolve(scenario, path: str, dist: Distribution, scale: bool = False) -> Var
                 "with an optional index, like plant.N1.amplitude[2]"
             )
         name, idx_text = m["name"], m["index"]
+        if obj is None:
+            raise SweepSpecError(
+                f"'{done}' is not set in this scenario, so '{path}' has nothing to vary; "
+                f"add its table to the scenario file ({_OPTIONAL_TABLES.get(done, 'see docs/scenario-files.md')})"
+            )
         if not dataclasses.is_dataclass(obj):
             raise SweepSpecError(f"'{done}' has no parameters inside it; '{path}' goes too deep")
         fields = {f.name: f for f in dataclasses.fields(obj)}
