@@ -22,6 +22,10 @@ def test_axes_are_parsed_and_bad_ones_refused(tmp_path, capsys):
     # a path the scenario does not have is refused before anything runs
     rc = cli.main(["envelope", "--x", "plant.wings=1,2", "--n", "2", "--duration", "0.1", "--out", str(tmp_path / "e")])
     assert rc == 2 and "wings" in capsys.readouterr().err
+    # a path into an optional table the scenario lacks says which table to add
+    rc = cli.main(["envelope", "--x", "sensing.sigma_p_a=0,0.01", "--n", "2", "--out", str(tmp_path / "e")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "[sensing], with [control] rate_hz" in err
 
 
 @pytest.mark.slow
