@@ -150,3 +150,19 @@ def test_each_sweep_run_sees_its_own_noise():
     # traceable: a batch folds its run indices in under vmap
     batch = jax.vmap(lambda i: with_run_noise(sc, i).sensing.seed)(jnp.arange(4))
     assert [int(x) for x in batch] == seeds[:4]
+
+
+def test_the_observer_bandwidth_is_a_controller_option():
+    from quadguard.control import make_controller
+    from quadguard.errors import QuadguardError
+
+    ctrl = make_controller("composite_barrier", "default", 2.0)
+    assert ctrl.observer.bandwidth == 2.0 and ctrl.step1 == CompositeBarrier().step1
+    assert make_controller("cbf_qp", observer_bandwidth=3.0).observer_bandwidth == 3.0
+    for args, match in (
+        (("composite_barrier", "weighted", 2.0), "RBF network"),
+        (("potential_field", "default", 2.0), "no attacker observer"),
+        (("composite_barrier", "default", -1.0), "positive"),
+    ):
+        with pytest.raises(QuadguardError, match=match):
+            make_controller(*args)

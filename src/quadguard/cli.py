@@ -32,7 +32,7 @@ def _cmd_run(args) -> int:
 
     enable_compilation_cache()
     scenario = load(args.scenario, duration=args.duration, rate_hz=args.rate_hz)
-    controller = make_controller(args.controller, args.variant)
+    controller = make_controller(args.controller, args.variant, args.observer_bandwidth)
     _, summ = run_and_write(
         scenario, controller, Path(args.out), figures=not args.no_figures, animate=args.animate, html=args.html
     )

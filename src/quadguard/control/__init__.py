@@ -34,16 +34,36 @@ __all__ = [
 VARIANTS = tuple(CompositeBarrier.variants())
 
 
-def make_controller(name: str, variant: str = "default"):
-    """A controller by its CLI name (``composite_barrier`` with a variant, or a baseline)."""
+def make_controller(name: str, variant: str = "default", observer_bandwidth: float | None = None):
+    """A controller by its CLI name (``composite_barrier`` with a variant, or a baseline);
+    ``observer_bandwidth`` (rad/s) replaces the attacker observer's (composite_barrier
+    variants that use the observer, and cbf_qp)."""
+    import dataclasses
+    import math
+
+    from quadguard.control.observer import AttackerObserver
     from quadguard.errors import QuadguardError
 
     if name not in CONTROLLERS:
         raise QuadguardError(
             f"unknown controller '{name}'; choose one of: {', '.join(CONTROLLERS)}"
         )
+    if observer_bandwidth is not None and not (math.isfinite(observer_bandwidth) and observer_bandwidth > 0):
+        raise QuadguardError(f"--observer-bandwidth must be a positive number of rad/s; got {observer_bandwidth}")
     if name == "composite_barrier":
         if variant not in VARIANTS:
             raise QuadguardError(f"unknown variant '{variant}'; choose one of: {', '.join(VARIANTS)}")
-        return CompositeBarrier.variants()[variant]
-    return CONTROLLERS[name]()
+        ctrl = CompositeBarrier.variants()[variant]
+        if observer_bandwidth is None:
+            return ctrl
+        if ctrl.attacker_velocity != "observer":
+            raise QuadguardError(
+                f"variant '{variant}' estimates the attacker velocity with the RBF network and has no observer; "
+                "--observer-bandwidth needs 'default' or 'observer'"
+            )
+        return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth)))
+    if observer_bandwidth is None:
+        return CONTROLLERS[name]()
+    if name == "cbf_qp":
+        return CBFQP(observer_bandwidth=float(observer_bandwidth))
+    raise QuadguardError(f"controller '{name}' has no attacker observer; drop --observer-bandwidth")

@@ -68,6 +68,7 @@ def _cell_config(base: dict[str, Any], axes: list[tuple[str, list[float]]], inde
         vary=tuple(vary),
         duration=base["duration"],
         rate_hz=rate,
+        observer_bandwidth=base["observer_bandwidth"],
     )
 
 
@@ -83,6 +84,7 @@ def run_envelope(
     variant: str = "default",
     duration: float | None = None,
     rate_hz: float | None = None,
+    observer_bandwidth: float | None = None,
     memory: str = "2GB",
     figures: bool = True,
     progress=None,
@@ -99,7 +101,7 @@ def run_envelope(
     if int(np.prod(shape)) > MAX_CELLS:
         raise EnvelopeError(f"{int(np.prod(shape))} cells; at most {MAX_CELLS} (fewer values per axis)")
     base = dict(scenario_ref=scenario_ref, controller=controller, variant=variant, n=n, seed=seed,
-                vary=tuple(vary), duration=duration, rate_hz=rate_hz)
+                vary=tuple(vary), duration=duration, rate_hz=rate_hz, observer_bandwidth=observer_bandwidth)
     out = Path(out)
     cells = list(np.ndindex(*shape))
     configs = {idx: _cell_config(base, axes, idx) for idx in cells}
@@ -118,6 +120,7 @@ def run_envelope(
         "scenario": scenario_ref,
         "controller": controller,
         "variant": variant,
+        "observer_bandwidth": observer_bandwidth,
         "n_per_cell": n,
         "seed": seed,
         "vary": list(vary),
@@ -203,6 +206,7 @@ def _cmd_envelope(args) -> int:
     run_envelope(
         args.scenario, axes, Path(args.out), n=args.n, seed=args.seed, vary=tuple(args.vary or ()),
         controller=args.controller, variant=args.variant, duration=args.duration, rate_hz=args.rate_hz,
+        observer_bandwidth=args.observer_bandwidth,
         memory=args.memory, figures=not args.no_figures,
         progress=None if args.quiet else (lambda m: console.print(m)),
     )

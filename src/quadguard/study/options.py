@@ -28,3 +28,10 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         choices=VARIANTS,
         help="composite-barrier variant: 'default' (D1-D7, docs/deviations.md), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
     )
+    p.add_argument(
+        "--observer-bandwidth",
+        type=float,
+        default=None,
+        metavar="W",
+        help="the attacker observer's bandwidth, rad/s (default 20); lower it for a noisy attacker measurement (docs/numerics.md)",
+    )

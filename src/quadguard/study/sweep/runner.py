@@ -64,6 +64,7 @@ class SweepConfig:
         vary: ``PATH=DIST`` / ``PATH*=DIST`` specs.
         duration: horizon override, s (``None``: the scenario's).
         rate_hz: sampled-data control at this rate (``None``: the scenario's).
+        observer_bandwidth: the attacker observer's bandwidth, rad/s (``None``: the controller's).
     """
 
     scenario_ref: str
@@ -74,6 +75,7 @@ class SweepConfig:
     vary: tuple[str, ...] = ()
     duration: float | None = None
     rate_hz: float | None = None
+    observer_bandwidth: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.n, int) and self.n >= 1):
@@ -116,7 +118,9 @@ class Prepared:
             "n": self.config.n,
             "seed": self.config.seed,
             "vary": [s.text for s in self.specs],
-        } | ({"rate_hz": float(self.scenario.control.rate_hz)} if self.scenario.control.rate_hz is not None else {})
+        } | ({"rate_hz": float(self.scenario.control.rate_hz)} if self.scenario.control.rate_hz is not None else {}) | (
+            {"observer_bandwidth": self.config.observer_bandwidth} if self.config.observer_bandwidth is not None else {}
+        )
 
     @property
     def identity_hash(self) -> str:
@@ -165,7 +169,7 @@ def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
     if scenario_text is None:
         scenario_text = _scenario_text(config.scenario_ref)
     scenario = _load_scenario(config.scenario_ref, config.duration, scenario_text, config.rate_hz)
-    controller = make_controller(config.controller, config.variant)
+    controller = make_controller(config.controller, config.variant, config.observer_bandwidth)
     specs = sorted((parse_vary(scenario, v) for v in config.vary), key=lambda s: s.path)
     check_unique(specs)
     return Prepared(config, scenario, controller, tuple(specs), scenario_text)
@@ -697,6 +701,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
         vary=_merge_vary(_sweep_section(args.scenario), args.vary or []),
         duration=args.duration,
         rate_hz=args.rate_hz,
+        observer_bandwidth=args.observer_bandwidth,
     )
     return config, {"memory": args.memory, "chunk_size": args.chunk_size}
 
