@@ -479,14 +479,14 @@ def print_table(r: dict) -> None:
         t.add_row("  its violation rates", ", ".join(f"{k} {v:.1%}" for k, v in rates.items()), "")
     full = r["details"]["sweep_full_horizon"]
     if full:
-        t.add_row(f"sweep runs/s, batch {full['batch']}, 20-s horizon", f"{full['runs_per_s']:.3g}", "")
-        t.add_row("  -> 1000 runs at 20 s (extrapolated, s)", f"{full['implied_1000_run_wall_s_extrapolated']:.3g}", "")
+        t.add_row(f"sweep runs/s, batch {full['batch']}, {r['paper_duration_s']:g}-s horizon", f"{full['runs_per_s']:.3g}", "")
+        t.add_row(f"  -> 1000 runs at {r['paper_duration_s']:g} s (extrapolated, s)", f"{full['implied_1000_run_wall_s_extrapolated']:.3g}", "")
     s = r["details"]["sampled_200hz"]
     row("paper run at 200 Hz, output held: wall after compile (s)", "sampled_200hz_paper_run_wall_s")
     if r.get("sweep_1000_T20_vehicle_200hz_wall_s") is not None:
-        row(f"sweep of {r['sweep_n']} runs, paper-vehicle (200 Hz, rotors, wind, noise), 20 s (s)",
+        row(f"sweep of {r['sweep_n']} runs, paper-vehicle (200 Hz, rotors, wind, noise), {r['paper_duration_s']:g} s (s)",
             "sweep_1000_T20_vehicle_200hz_wall_s")
-    t.add_row(f"  sweep runs/s at batch {s['batch']}, 20 s: 200 Hz / adaptive",
+    t.add_row(f"  sweep runs/s at batch {s['batch']}, {r['paper_duration_s']:g} s: 200 Hz / adaptive",
               f"{s['sampled_runs_per_s']:.3g} / {s['adaptive_runs_per_s']:.3g} (x{s['speedup']:.2f})", "")
     row("peak RSS (MB)", "peak_rss_mb", "{:.0f}")
     p = r["details"]["profile"]
