@@ -75,7 +75,7 @@ def test_first_sample_is_a_held_output_and_an_euler_step(paper):
 @pytest.mark.slow
 @pytest.mark.study
 def test_plant_integration_between_samples_is_converged(paper):
-    """One Tsit5 step per 5-ms period already gives the plant to 1e-9 m: 4 steps
+    """One Tsit5 step per 5-ms period already gives the plant to 1e-8 m: 4 steps
     change nothing that matters (the input is held, the right-hand side smooth)."""
     ctrl = CompositeBarrier()
     a = simulate(sampled(paper, 200.0, 1), ctrl)

@@ -213,7 +213,7 @@ class ControlSettings(eqx.Module):
             integrated between samples (``quadguard.simulate``).
         substeps: fixed ``Tsit5`` steps of the plant per sample period. The plant is
             smooth between samples (its input is held), so one step of 5 ms at 200 Hz is
-            accurate to about 1e-9 m (docs/numerics.md).
+            accurate to 1e-8 m over the first second (docs/numerics.md).
     """
 
     rate_hz: float | None = eqx.field(static=True, default=None, converter=lambda r: None if r is None else float(r))
