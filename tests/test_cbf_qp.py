@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import quadguard  # noqa: F401  (x64)
@@ -69,6 +69,7 @@ _vec = st.tuples(*[st.floats(-80.0, 80.0, allow_nan=False)] * 3)
 
 @settings(max_examples=150, deadline=None)
 @given(u0=_vec, a=_vec, b=st.floats(-150.0, 150.0), width=st.floats(1.0, 60.0))
+@example(u0=(0.0, -3.0, 0.0), a=(0.0, -2.2250738585072014e-308, 1.0), b=0.0, width=1.0)  # a subnormal row entry gave NaN
 def test_qp_solution_is_optimal_and_feasible_or_reported_infeasible(u0, a, b, width):
     u0, a = np.array(u0), np.array(a)
     if np.linalg.norm(a) < 1e-3:

@@ -139,7 +139,9 @@ def project_box_halfspace(u0: Vec3, a: Vec3, b: Scalar, lo: Vec3, hi: Vec3) -> Q
     def phi(lam):
         return a @ jnp.clip(u0 - lam * a, lo, hi)
 
-    nonzero = a != 0.0
+    # components negligible against the largest one (subnormal ones included) take no
+    # part in the breakpoints: their quotients would overflow to inf, and inf * 0 is NaN
+    nonzero = jnp.abs(a) > 1e-12 * jnp.max(jnp.abs(a))
     a_safe = jnp.where(nonzero, a, 1.0)
     breaks = jnp.concatenate([(u0 - lo) / a_safe, (u0 - hi) / a_safe])
     breaks = jnp.where(jnp.concatenate([nonzero, nonzero]), jnp.maximum(breaks, 0.0), 0.0)
