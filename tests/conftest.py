@@ -10,3 +10,11 @@ import jax  # noqa: E402
 import quadguard  # noqa: E402,F401  (enables jax_enable_x64)
 
 assert jax.config.jax_enable_x64
+
+# Property tests draw the same examples on every run, so that `make test` is reproducible;
+# HYPOTHESIS_PROFILE=explore draws new ones (to look for failures, not for CI).
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("reproducible", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "reproducible"))
