@@ -68,17 +68,17 @@ class ClosedLoopState(eqx.Module):
     rotors: Float[Array, "4"] | None = None  # rotor thrusts, N (with a rotor model)
 
 
+def all_finite(y) -> Array:
+    """Whether every leaf of the pytree ``y`` is finite."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)]))
+
+
 def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopState:
     """d/dt of the closed loop: eqs (1)-(3) under the controller, and p_a' = v_a(Z_a)."""
     scenario, controller = args
     out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
     plant = scenario.plant
-    if plant.rotors is None:
-        F, tau = plant.actuate(out.F, out.tau)
-        rotors_dot = None
-    else:  # allocation, per-rotor limits, motor lag (quadguard.model.rotors)
-        F, tau = plant.rotors.wrench(y.rotors)
-        rotors_dot = plant.rotors.lag(y.rotors, plant.rotors.command(out.F, out.tau))
+    F, tau, rotors_dot = plant.deliver(out.F, out.tau, y.rotors)
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
     p_a_dot = scenario.attacker.velocity(y.plant.p - y.p_a)
     return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot, rotors=rotors_dot)
@@ -165,8 +165,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
         return controller(t, y.plant, y.p_a, y.controller, scenario.knowledge).u[2] <= 0.0
 
     def nonfinite(t, y, args, **kwargs):
-        leaves = jax.tree_util.tree_leaves(y)
-        return ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        return ~all_finite(y)
 
     conds = (
         tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,)
@@ -219,8 +218,7 @@ def _event_flags(scenario: Scenario, controller: AbstractController, y: ClosedLo
     """The stopping conditions of :func:`solve`, checked at one state (sampled-data
     control): one flag per margin in MARGIN_NAMES (a margin at or below 0), thrust
     reversal, non-finite state."""
-    leaves = jax.tree_util.tree_leaves(y)
-    nonfinite = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    nonfinite = ~all_finite(y)
     if controller.terminates_on_violation:
         marg = _margins_of(y, scenario, controller)
         flags = [marg[name] <= 0.0 for name in MARGIN_NAMES] + [u3 <= 0.0]
@@ -242,9 +240,8 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     a non-finite state) are checked at every sample, so a run ends at the first sample
     instant that sees one, and keeps that state. The saved grid falls on sample
     instants (``check_control``)."""
-    control, settings = scenario.control, scenario.solver
-    check_control(control, scenario.duration, settings.save_dt, scenario.sensing, scenario.wind)  # static: raises while tracing
-    T = 1.0 / control.rate_hz
+    control, settings = scenario.control, scenario.solver  # checked by solve (check_control)
+    T = control.period
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
     n_save = ts.shape[0]
@@ -257,13 +254,9 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
 
     def held(t, z, args):
         ps, p_a, thrusts = z  # plant, attacker, rotor thrusts (None without rotors)
-        F, tau, gust = args  # the held command and the held gust
+        F_cmd, tau_cmd, gust = args  # the held command and the held gust
         N1 = plant.N1(t) if wind is None else plant.N1(t) + wind.drag_force(ps.v, gust)
-        if plant.rotors is None:
-            thrusts_dot = None
-        else:  # the held command is the rotors' command; they lag behind it
-            thrusts_dot = plant.rotors.lag(thrusts, plant.rotors.command(F, tau))
-            F, tau = plant.rotors.wrench(thrusts)
+        F, tau, thrusts_dot = plant.deliver(F_cmd, tau_cmd, thrusts)
         return (
             plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, N1, plant.N2(t)),
             attacker.velocity(ps.p - p_a),
@@ -276,22 +269,24 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
 
     sensing = scenario.sensing
 
+    def observe(line, k, y):
+        """What the controller sees at sample k: the true state, or its noisy, delayed measurement."""
+        if sensing is None:
+            return line, y.plant, y.p_a
+        return line.push_and_read(k, *sensing.measure(k, y.plant, y.p_a))
+
     def sample(carry, _):
         y, k, alive, mask, line, xw = carry
         t = k * T
-        if sensing is None:
-            seen_plant, seen_p_a = y.plant, y.p_a
-        else:
-            line, seen_plant, seen_p_a = line.push_and_read(k, *sensing.measure(k, y.plant, y.p_a))
+        line, seen_plant, seen_p_a = observe(line, k, y)
         out = controller(t, seen_plant, seen_p_a, y.controller, knowledge)
         flags = _event_flags(scenario, controller, y, out.u[2])
         stop = alive & jnp.any(flags)
         mask = jnp.where(stop, flags, mask)
         alive = alive & ~stop
-        held_cmd = (out.F, out.tau) if plant.rotors is not None else plant.actuate(out.F, out.tau)
         sol = diffrax.diffeqsolve(
             term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a, y.rotors),
-            args=(*held_cmd, None if wind is None else C_w @ xw),
+            args=(out.F, out.tau, None if wind is None else C_w @ xw),
             stepsize_controller=diffrax.StepTo(t + grid), saveat=diffrax.SaveAt(t1=True),
             max_steps=control.substeps,
         )
@@ -322,10 +317,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     )
     # a run that stops mid-interval: its end state is checked once more at t_end (a stop
     # found in the last sample of the horizon is seen here too)
-    if sensing is None:
-        seen_final = (y_end.plant, y_end.p_a)
-    else:
-        _, *seen_final = line_end.push_and_read(k_end, *sensing.measure(k_end, y_end.plant, y_end.p_a))
+    _, *seen_final = observe(line_end, k_end, y_end)
     out_end = controller(k_end * T, seen_final[0], seen_final[1], y_end.controller, knowledge)
     end_flags = _event_flags(scenario, controller, y_end, out_end.u[2])
     late = alive & jnp.any(end_flags)
@@ -368,10 +360,7 @@ def outputs(
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
     rotors = scenario.plant.rotors
-    if rotors is None:
-        F_delivered, tau_delivered = scenario.plant.actuate(out.F, out.tau)
-    else:
-        F_delivered, tau_delivered = rotors.wrench(y.rotors)
+    F_delivered, tau_delivered, _ = scenario.plant.deliver(out.F, out.tau, y.rotors)
     sig = {
         "p": y.plant.p,
         "v": y.plant.v,
@@ -401,8 +390,7 @@ def outputs(
     if rotors is not None:
         sig["rotor_thrust"] = y.rotors
         sig["rotor_command"] = rotors.command(out.F, out.tau)
-        unclipped = jnp.linalg.solve(rotors.allocation(), jnp.concatenate([out.F[None], out.tau]))
-        sig["rotor_saturated"] = jnp.any((unclipped < 0.0) | (unclipped > rotors.T_max)).astype(jnp.float64)
+        sig["rotor_saturated"] = rotors.saturated(out.F, out.tau).astype(jnp.float64)
     if measured is not None:
         sig["p_measured"] = seen_plant.p
         sig["Theta_measured"] = seen_plant.Theta

@@ -67,10 +67,18 @@ class Rotors(eqx.Module):
         x, y, s = self.positions()
         return jnp.stack([jnp.ones(4), -y, x, s * self.k_tau])
 
+    def allocate(self, F: Scalar, tau: Vec3) -> Vec4:
+        """``A^-1 (F, tau)``: the rotor thrusts that deliver ``(F, tau)``, before the limits."""
+        return jnp.linalg.solve(self.allocation(), jnp.concatenate([F[None], tau]))
+
     def command(self, F: Scalar, tau: Vec3) -> Vec4:
         """The rotor thrusts that deliver ``(F, tau)``, each clipped to ``[0, T_max]``."""
-        T = jnp.linalg.solve(self.allocation(), jnp.concatenate([F[None], tau]))
-        return jnp.clip(T, 0.0, self.T_max)
+        return jnp.clip(self.allocate(F, tau), 0.0, self.T_max)
+
+    def saturated(self, F: Scalar, tau: Vec3) -> Array:
+        """Whether ``(F, tau)`` asks some rotor for a thrust outside ``[0, T_max]``."""
+        T = self.allocate(F, tau)
+        return jnp.any((T < 0.0) | (T > self.T_max))
 
     def wrench(self, T: Vec4) -> tuple[Scalar, Vec3]:
         """``(F, tau)`` the body receives from rotor thrusts ``T``."""

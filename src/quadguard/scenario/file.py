@@ -358,6 +358,12 @@ class SolverTable(_Table):
         return self
 
 
+#: a PRNG seed
+Seed = Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")]
+#: the six parameters of Dryden turbulence
+TURBULENCE = ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w")
+
+
 class ControlTable(_Table):
     """``[control]``: how the controller is executed (omit it for continuous control)."""
 
@@ -374,7 +380,7 @@ class SensingTable(_Table):
     sigma_omega: NonNegative = 0.0
     sigma_p_a: NonNegative = 0.0
     delay_s: NonNegative = 0.0
-    seed: Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")] = 0
+    seed: Seed = 0
 
 
 class WindTable(_Table):
@@ -394,15 +400,15 @@ class WindTable(_Table):
     steady: Annotated[list[Finite], Field(min_length=3, max_length=3, description="a list of 3 finite numbers, m/s")] = [0.0, 0.0, 0.0]
     airspeed: Positive = 2.0
     drag: NonNegative = 0.25
-    seed: Annotated[int, Field(ge=0, lt=2**32, description="an integer in 0 .. 2^32 - 1")] = 0
+    seed: Seed = 0
 
     @model_validator(mode="after")
     def _one_turbulence(self):
-        explicit = [k for k in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w") if getattr(self, k) is not None]
+        explicit = [k for k in TURBULENCE if getattr(self, k) is not None]
         if self.intensity is not None and explicit:
             _fail(f"wind has both intensity and {', '.join(explicit)}", "either intensity (with altitude_m) or the six sigma_*, L_*")
         if explicit and len(explicit) != 6:
-            missing = sorted(set(("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w")) - set(explicit))
+            missing = [k for k in TURBULENCE if k not in explicit]
             _fail(f"wind gives {', '.join(explicit)} but not {', '.join(missing)}", "all six of sigma_u, sigma_v, sigma_w, L_u, L_v, L_w")
         return self
 
@@ -411,7 +417,7 @@ class WindTable(_Table):
         if self.intensity not in (None, "none"):
             return Wind.dryden(self.intensity, self.altitude_m, **common)
         if self.sigma_u is not None:
-            return Wind(**{k: getattr(self, k) for k in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w")}, **common)
+            return Wind(**{k: getattr(self, k) for k in TURBULENCE}, **common)
         return Wind(**common)
 
 
@@ -1133,7 +1139,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
     if sc.wind is not None:
         w = sc.wind
         L += ["", "[wind]  # steady wind + Dryden turbulence (MIL-F-8785C) through the drag -drag (v - w)"]
-        for name in ("sigma_u", "sigma_v", "sigma_w", "L_u", "L_v", "L_w"):
+        for name in TURBULENCE:
             L.append(f"{name} = {f(getattr(w, name), 'wind.' + name)}")
         L.append(f"steady = {_toml_vec(w.steady, 'wind.steady', (3,))}  # m/s")
         L.append(f"airspeed = {f(w.airspeed, 'wind.airspeed')}  # m/s, of the frozen-field hypothesis")

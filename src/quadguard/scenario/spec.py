@@ -41,8 +41,8 @@ from quadguard.scenario.rbf import RBFNetwork
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
+Vec4 = Float[Array, "4"]
 
-_f64 = f64
 
 
 class Mission(eqx.Module):
@@ -62,11 +62,11 @@ class Mission(eqx.Module):
     Omega_a: Callable[[Scalar], Scalar]
     Omega_H: Callable[[Scalar, Scalar], Scalar]
     psi_d: Callable[[Scalar], Scalar]
-    eps: Scalar = eqx.field(converter=_f64)
+    eps: Scalar = eqx.field(converter=f64)
 
 
 def _vec3(x):
-    return jnp.broadcast_to(_f64(x), (3,))
+    return jnp.broadcast_to(f64(x), (3,))
 
 
 class Plant(eqx.Module):
@@ -77,19 +77,29 @@ class Plant(eqx.Module):
     ``inf`` (the default) is no limit.
     """
 
-    m: Scalar = eqx.field(converter=_f64)  # mass, kg (measured)
-    J: Float[Array, "3 3"] = eqx.field(converter=_f64)  # inertia, kg m^2 (unknown)
-    g: Scalar = eqx.field(converter=_f64)  # gravity, m/s^2
+    m: Scalar = eqx.field(converter=f64)  # mass, kg (measured)
+    J: Float[Array, "3 3"] = eqx.field(converter=f64)  # inertia, kg m^2 (unknown)
+    g: Scalar = eqx.field(converter=f64)  # gravity, m/s^2
     N1: Callable[[Scalar], Vec3]  # force disturbance N_1(t), N (unknown)
     N2: Callable[[Scalar], Vec3]  # torque disturbance N_2(t), N m (unknown)
-    F_max: Scalar = eqx.field(converter=_f64, default=float("inf"))  # thrust limit, N
+    F_max: Scalar = eqx.field(converter=f64, default=float("inf"))  # thrust limit, N
     tau_max: Vec3 = eqx.field(converter=_vec3, default=float("inf"))  # torque limits, N m
     rotors: Rotors | None = None  # four rotors with lag and limits; replaces F_max, tau_max
 
     def actuate(self, F: Scalar, tau: Vec3) -> tuple[Scalar, Vec3]:
         """What the actuators deliver for the commanded thrust and torques (without a
-        rotor model; with one, what they deliver is ``rotors.wrench`` of the rotor state)."""
+        rotor model; with one, see :meth:`deliver`)."""
         return jnp.clip(F, 0.0, self.F_max), jnp.clip(tau, -self.tau_max, self.tau_max)
+
+    def deliver(self, F: Scalar, tau: Vec3, thrusts: Vec4 | None) -> tuple[Scalar, Vec3, Vec4 | None]:
+        """``(F, tau)`` the body receives for the commanded ``(F, tau)``, and the rotor
+        thrusts' derivative: the clipped command without a rotor model (``thrusts``,
+        and the derivative, ``None``); with one, the wrench of the rotors' thrusts,
+        which lag behind the allocated, per-rotor clipped command."""
+        if self.rotors is None:
+            return *self.actuate(F, tau), None
+        F_del, tau_del = self.rotors.wrench(thrusts)
+        return F_del, tau_del, self.rotors.lag(thrusts, self.rotors.command(F, tau))
 
 
 class Attacker(eqx.Module):
@@ -100,8 +110,8 @@ class Attacker(eqx.Module):
     """
 
     law: Callable[[Vec3], Vec3]
-    p_a0: Vec3 = eqx.field(converter=_f64)
-    speed_scale: Scalar = eqx.field(converter=_f64, default=1.0)
+    p_a0: Vec3 = eqx.field(converter=f64)
+    speed_scale: Scalar = eqx.field(converter=f64, default=1.0)
 
     def velocity(self, Z_a: Vec3) -> Vec3:
         """``p_a'`` at the relative position ``Z_a = p - p_a``."""
@@ -111,28 +121,28 @@ class Attacker(eqx.Module):
 class PositionGains(eqx.Module):
     """Gains and adaptation rates of the position loop (eqs 18, 24, 27, 29-31)."""
 
-    K_e: Scalar = eqx.field(converter=_f64)
-    K_a: Scalar = eqx.field(converter=_f64)
-    K_v: Scalar = eqx.field(converter=_f64)
-    K_s: Scalar = eqx.field(converter=_f64)
-    n_delta_a: Scalar = eqx.field(converter=_f64)
-    sigma_delta_a: Scalar = eqx.field(converter=_f64)
-    n_wa: Scalar = eqx.field(converter=_f64)
-    sigma_wa: Scalar = eqx.field(converter=_f64)
-    n_mu_m: Scalar = eqx.field(converter=_f64)
-    sigma_mu_m: Scalar = eqx.field(converter=_f64)
+    K_e: Scalar = eqx.field(converter=f64)
+    K_a: Scalar = eqx.field(converter=f64)
+    K_v: Scalar = eqx.field(converter=f64)
+    K_s: Scalar = eqx.field(converter=f64)
+    n_delta_a: Scalar = eqx.field(converter=f64)
+    sigma_delta_a: Scalar = eqx.field(converter=f64)
+    n_wa: Scalar = eqx.field(converter=f64)
+    sigma_wa: Scalar = eqx.field(converter=f64)
+    n_mu_m: Scalar = eqx.field(converter=f64)
+    sigma_mu_m: Scalar = eqx.field(converter=f64)
 
 
 class AttitudeGains(eqx.Module):
     """Gains and adaptation rates of the attitude loop (eqs 40-43, 60)."""
 
-    K_Theta: Scalar = eqx.field(converter=_f64)
-    nu: Scalar = eqx.field(converter=_f64)
-    K_omega: Scalar = eqx.field(converter=_f64)
-    n_rho_J: Scalar = eqx.field(converter=_f64)
-    sigma_rho_J: Scalar = eqx.field(converter=_f64)
-    n_mu_J: Scalar = eqx.field(converter=_f64)
-    sigma_mu_J: Scalar = eqx.field(converter=_f64)
+    K_Theta: Scalar = eqx.field(converter=f64)
+    nu: Scalar = eqx.field(converter=f64)
+    K_omega: Scalar = eqx.field(converter=f64)
+    n_rho_J: Scalar = eqx.field(converter=f64)
+    sigma_rho_J: Scalar = eqx.field(converter=f64)
+    n_mu_J: Scalar = eqx.field(converter=f64)
+    sigma_mu_J: Scalar = eqx.field(converter=f64)
 
 
 class Design(eqx.Module):
@@ -148,7 +158,7 @@ class Design(eqx.Module):
 
     position: PositionGains
     attitude: AttitudeGains
-    eps_r: Scalar = eqx.field(converter=_f64)
+    eps_r: Scalar = eqx.field(converter=f64)
     rbf: RBFNetwork
 
 
@@ -158,17 +168,17 @@ class InitialConditions(eqx.Module):
     ``sdot0 = None`` means ``sdot(0) = v_d(s(0), d_a(0))`` (no initial speed error).
     """
 
-    p0: Vec3 = eqx.field(converter=_f64)
-    v0: Vec3 = eqx.field(converter=_f64)
-    Theta0: Vec3 = eqx.field(converter=_f64)
-    omega0: Vec3 = eqx.field(converter=_f64)
-    s0: Scalar = eqx.field(converter=_f64)
+    p0: Vec3 = eqx.field(converter=f64)
+    v0: Vec3 = eqx.field(converter=f64)
+    Theta0: Vec3 = eqx.field(converter=f64)
+    omega0: Vec3 = eqx.field(converter=f64)
+    s0: Scalar = eqx.field(converter=f64)
     sdot0: Scalar | None
     W_hat0: Float[Array, "n 3"] | None  # None: zeros
-    delta_hat0: Scalar = eqx.field(converter=_f64)
-    mu_m_hat0: Scalar = eqx.field(converter=_f64)
-    mu_J_hat0: Scalar = eqx.field(converter=_f64)
-    rho_J_hat0: Scalar = eqx.field(converter=_f64)
+    delta_hat0: Scalar = eqx.field(converter=f64)
+    mu_m_hat0: Scalar = eqx.field(converter=f64)
+    mu_J_hat0: Scalar = eqx.field(converter=f64)
+    rho_J_hat0: Scalar = eqx.field(converter=f64)
 
 
 SolverName = Literal["Tsit5", "Dopri5", "Dopri8", "Kvaerno5"]
@@ -267,10 +277,10 @@ def check_control(
 class Cylinder(eqx.Module):
     """A static vertical cylinder (drawn in figures, reported as clearance)."""
 
-    centre: Float[Array, "2"] = eqx.field(converter=_f64)  # (x, y), m
-    radius: Scalar = eqx.field(converter=_f64)
-    z_min: Scalar = eqx.field(converter=_f64)
-    z_max: Scalar = eqx.field(converter=_f64)
+    centre: Float[Array, "2"] = eqx.field(converter=f64)  # (x, y), m
+    radius: Scalar = eqx.field(converter=f64)
+    z_min: Scalar = eqx.field(converter=f64)
+    z_max: Scalar = eqx.field(converter=f64)
 
     def clearance(self, p: Vec3) -> Scalar:
         """Horizontal distance from ``p`` to the cylinder surface (negative inside)."""
@@ -393,9 +403,9 @@ def initial_path_speed(scenario: Scenario) -> Scalar:
     """sdot(0): the given value, or ``v_d(s0, d_a(0))`` when unset."""
     ic = scenario.initial
     if ic.sdot0 is not None:
-        return _f64(ic.sdot0)
+        return f64(ic.sdot0)
     d_a0 = jnp.linalg.norm(ic.p0 - scenario.attacker.p_a0)
-    return _f64(scenario.mission.v_d(ic.s0, d_a0))
+    return f64(scenario.mission.v_d(ic.s0, d_a0))
 
 
 def replace(scenario: Scenario, where: Callable, value) -> Scenario:

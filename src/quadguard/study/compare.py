@@ -505,6 +505,8 @@ def _cmd_compare(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register ``quadguard compare``."""
+    from quadguard.study.options import add_rate_option
+
     p = subparsers.add_parser(
         "compare",
         help="run several controllers on one scenario and compare them",
@@ -524,12 +526,7 @@ def add_parser(subparsers) -> None:
         "controller-by-scenario matrix (matrix.md, matrix.json)",
     )
     p.add_argument("--duration", type=float, default=None, help="horizon in s (default: each scenario's)")
-    p.add_argument(
-        "--rate-hz",
-        type=float,
-        default=None,
-        help="sampled-data control at this rate, output held (default: each scenario's [control], else continuous)",
-    )
+    add_rate_option(p)
     p.add_argument(
         "--controllers",
         nargs="+",

@@ -11,6 +11,11 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """``--scenario``, ``--duration`` and ``--rate-hz``, shared by every command that simulates."""
     p.add_argument("--scenario", default="paper", help="built-in name or scenario file (.toml)")
     p.add_argument("--duration", type=float, default=None, help="horizon in s (default: the scenario's)")
+    add_rate_option(p)
+
+
+def add_rate_option(p: argparse.ArgumentParser) -> None:
+    """``--rate-hz`` (also for ``compare``, whose ``--scenario`` takes several)."""
     p.add_argument(
         "--rate-hz",
         type=float,

@@ -23,7 +23,7 @@ import numpy as np
 from quadguard.control.barrier import geometry
 from quadguard.control.base import AbstractController
 from quadguard.scenario.spec import Scenario
-from quadguard.simulate import MARGIN_NAMES, outputs, solve
+from quadguard.simulate import MARGIN_NAMES, all_finite, outputs, solve
 from quadguard.study.sweep.params import VarySpec, apply_all, with_run_noise
 
 #: metric name -> meaning (the columns of runs.parquet after the drawn parameters)
@@ -110,20 +110,15 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
     append_final = ~jnp.any(on_grid) | (raw.t_final > last_grid + 1e-12)
     keep0 = jnp.concatenate([on_grid, append_final[None]])
 
-    def finite_state(y):
-        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y)]))
+    def at(t, y, m):
+        return all_finite(y), point_metrics(scenario, controller, t, y, m)
 
-    def at(t, y, m=None):
-        return finite_state(y), point_metrics(scenario, controller, t, y, m)
-
-    if raw.measured is None:  # the controller saw the true state
-        fin_grid, P_grid = jax.lax.map(lambda ty: at(*ty), (raw.ts, raw.ys))
-        fin_end, P_end = at(raw.t_final, raw.y_final)
-    else:  # sampled-data sensing: what it measured, aligned with ys (last slot: the end state's)
-        m_grid = jax.tree_util.tree_map(lambda x: x[:n], raw.measured)
-        m_end = jax.tree_util.tree_map(lambda x: x[-1], raw.measured)
-        fin_grid, P_grid = jax.lax.map(lambda tym: at(*tym), (raw.ts, raw.ys, m_grid))
-        fin_end, P_end = at(raw.t_final, raw.y_final, m_end)
+    # what the controller measured under sampled-data sensing (None: the true state),
+    # aligned with ys; its last slot is the end state's
+    m_grid = jax.tree_util.tree_map(lambda x: x[:n], raw.measured)
+    m_end = jax.tree_util.tree_map(lambda x: x[-1], raw.measured)
+    fin_grid, P_grid = jax.lax.map(lambda tym: at(*tym), (raw.ts, raw.ys, m_grid))
+    fin_end, P_end = at(raw.t_final, raw.y_final, m_end)
     finite = jnp.concatenate([fin_grid, fin_end[None]])
     P = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), P_grid, P_end)
     # kept points: the grid up to the end (+ the end state), cut at the first non-finite
