@@ -127,3 +127,11 @@ def test_wind_table_is_validated_and_round_trips(tmp_path, capsys):
     back = load_scenario(path)
     assert dump_scenario(back) == text and int(back.wind.seed) == 4
     np.testing.assert_allclose(np.asarray(back.wind.steady), [1.0, 0.5, 0.0])
+
+
+def test_each_sweep_run_sees_its_own_turbulence():
+    from quadguard.study.sweep.params import with_run_noise
+
+    sc = dataclasses.replace(scenarios.paper(duration=1.0), control=ControlSettings(rate_hz=200.0), wind=WIND)
+    seeds = [int(with_run_noise(sc, i).wind.seed) for i in range(20)]
+    assert len(set(seeds)) == 20 and int(with_run_noise(sc, 5).wind.seed) == seeds[5]

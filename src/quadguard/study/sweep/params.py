@@ -447,15 +447,23 @@ def apply_all(scenario, specs: list[VarySpec], values) -> Any:
     return scenario
 
 
+#: the seeded random sources of a scenario (each optional)
+_NOISE_SOURCES = ("sensing", "wind")
+
+
 def with_run_noise(scenario, run_index) -> Any:
-    """Run ``run_index``'s own sensor noise: the scenario's ``sensing.seed`` folded with
-    the run index, so that the runs of a sweep see independent noise, each reproducible
-    from the file's seed and its index (a scenario without sensing is returned as is)."""
-    if scenario.sensing is None:
-        return scenario
-    key = jax.random.fold_in(jax.random.PRNGKey(scenario.sensing.seed), jnp.asarray(run_index, dtype=jnp.uint32))
-    seed = jax.random.bits(key, (), dtype=jnp.uint32)
-    return eqx.tree_at(lambda s: s.sensing.seed, scenario, seed)
+    """Run ``run_index``'s own noise: the seed of each random source the scenario has
+    (sensor noise, turbulence) folded with the run index, so that the runs of a sweep
+    see independent noise, each reproducible from the file's seeds and its index (a
+    scenario without any is returned as is)."""
+    for name in _NOISE_SOURCES:
+        source = getattr(scenario, name)
+        if source is None:
+            continue
+        key = jax.random.fold_in(jax.random.PRNGKey(source.seed), jnp.asarray(run_index, dtype=jnp.uint32))
+        seed = jax.random.bits(key, (), dtype=jnp.uint32)
+        scenario = eqx.tree_at(lambda s, name=name: getattr(s, name).seed, scenario, seed)
+    return scenario
 
 
 def value_columns(specs: list[VarySpec], values: list[np.ndarray]) -> dict[str, np.ndarray]:
