@@ -109,7 +109,7 @@ def test_margins_signs():
     s, p, p_a = sample_point(3)
     geo = barrier.geometry(mission, s, p, p_a)
     m = barrier.margins(geo, mission.eps)
-    assert float(m["safety"]) == pytest.approx(float(geo.d_a - geo.Omega_a))
+    assert float(m["safety"]) == pytest.approx(float(geo.d_a[0] - geo.Omega_a[0]))
     assert float(m["upper"]) == pytest.approx(float(geo.Omega_H - geo.d_e))
     assert float(m["lower"]) == pytest.approx(float(geo.d_e - EPS))
 

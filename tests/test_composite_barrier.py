@@ -53,12 +53,14 @@ def _attitude_init(controller):
     return _INIT[key]
 
 
-def random_state(seed, controller):
+def random_state(seed, controller, n_attackers=1):
+    """A random admissible state: every margin above 5 cm, ``n_attackers`` attackers
+    (shapes ``(N, 3)``, ``(N, n, 3)``, ``(N,)``)."""
     r = np.random.default_rng(seed)
     mission = KN.mission
     while True:
         s = jnp.asarray(r.uniform(0.0, 10.0))
-        p_a = jnp.asarray(r.normal(size=3) * 3.0 + np.array([3.0, 0.0, -4.0]))
+        p_a = jnp.asarray(r.normal(size=(n_attackers, 3)) * 3.0 + np.array([3.0, 0.0, -4.0]))
         p = jnp.asarray(r.normal(size=3) * 2.0)
         geo = barrier.geometry(mission, s, p, p_a)
         d = p - geo.p_d
@@ -67,27 +69,33 @@ def random_state(seed, controller):
         if all(float(v) > 0.05 for v in barrier.margins(geo, mission.eps).values()):
             break
     n = SC.design.rbf.n
+    N = n_attackers
     state = CompositeBarrierState(
         s=s,
         sdot=jnp.asarray(r.uniform(0.5, 2.5)),
-        W_hat=jnp.asarray(r.normal(size=(n, 3)) * 0.5),
-        delta_hat=jnp.asarray(r.uniform(0.0, 0.5)),
+        W_hat=jnp.asarray(r.normal(size=(N, n, 3)) * 0.5),
+        delta_hat=jnp.asarray(r.uniform(0.0, 0.5, size=N)),
         mu_m_hat=jnp.asarray(r.uniform(0.0, 0.5)),
         attitude=_attitude_init(controller),
         observer=None
         if controller.attacker_velocity == "rbf"
         else ObserverState(
-            p_a_hat=p_a + jnp.asarray(r.normal(size=3) * 0.01),
-            v_a_hat=jnp.asarray(r.normal(size=3)),
-            a_a_hat=jnp.asarray(r.normal(size=3)),
+            p_a_hat=p_a + jnp.asarray(r.normal(size=(N, 3)) * 0.01),
+            v_a_hat=jnp.asarray(r.normal(size=(N, 3))),
+            a_a_hat=jnp.asarray(r.normal(size=(N, 3))),
         ),
     )
     plant = PlantState(
         p=p, v=jnp.asarray(r.normal(size=3)), Theta=jnp.asarray(r.normal(size=3) * 0.1), omega=jnp.zeros(3)
     )
-    pa_dot = jnp.asarray(r.normal(size=3))  # an arbitrary true attacker velocity
+    pa_dot = jnp.asarray(r.normal(size=(N, 3)))  # arbitrary true attacker velocities
     N1 = jnp.asarray(r.normal(size=3) * 0.2)
     return plant, p_a, state, pa_dot, N1
+
+
+def rows_r(x):
+    """r(|x_i|) for each attacker's row x_i."""
+    return robust_gain(jnp.sum(x**2, axis=-1), EPS_R)
 
 
 def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None):
@@ -112,24 +120,23 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
 
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
     ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo)  # noqa: E731
-    H_a = -jax.jacfwd(lambda q: ref(q).alpha_v)(p_a)
-    sig_pa = jax.jacfwd(lambda q: ref(q).sigma)(p_a)  # = -v_d,da e_a as printed
+    H_a = -jax.jacfwd(lambda q: ref(q).alpha_v)(p_a)  # (3, N, 3)
+    sig_pa = jax.jacfwd(lambda q: ref(q).sigma)(p_a)  # (N, 3); = -v_d,da e_a as printed
     z_v = plant.v - sf.alpha_v
     z_s = st.sdot - sf.sigma
     va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
     Delta = pa_dot - va_hat
     k_p = ctrl.k_p(KN)
-    c = k_p * sf.G_1 - H_a.T @ z_v + z_s * sig_pa
-    w = H_a.T @ z_v
+    w = jnp.einsum("jik,j->ik", H_a, z_v)  # H_a,i^T z_v, one row per attacker
+    c = k_p * sf.G_1 - w + z_s * sig_pa
     rhs = (
-        -k_p * (GAINS.K_e * sf.eta_e**2 + GAINS.K_a * sf.eta_a**2)
+        -k_p * (GAINS.K_e * sf.eta_e**2 + GAINS.K_a * jnp.sum(sf.eta_a**2))
         - GAINS.K_v * z_v @ z_v
         - GAINS.K_s * z_s**2
-        - st.delta_hat
-        * (k_p * robust_gain(sf.G_1 @ sf.G_1, EPS_R) + robust_gain(w @ w, EPS_R) + robust_gain(z_s**2 * sig_pa @ sig_pa, EPS_R))
+        - jnp.sum(st.delta_hat * (k_p * rows_r(sf.G_1) + rows_r(w) + rows_r(z_s * sig_pa)))
         - st.mu_m_hat * robust_gain(z_v @ z_v, EPS_R)
         + z_v @ N1 / M_MASS
-        - Delta @ c
+        - jnp.sum(Delta * c)
     )
     # Step 1's residual: what the stabilising function leaves of the demanded decrease
     # (zero as printed; the lambda^2 term of D1, checked on its own below; D7's bound)
@@ -143,14 +150,16 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat):
     _, Vp_dot = jax.jvp(
         lambda s_, p_, q: barrier.composite_barrier(KN.mission, s_, p_, q), (s, p, p_a), (sf.sigma, sf.alpha_v, va_hat)
     )
-    return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * sf.eta_a**2 + delta_hat * robust_gain(sf.G_1 @ sf.G_1, EPS_R)
+    return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * jnp.sum(sf.eta_a**2) + jnp.sum(delta_hat * rows_r(sf.G_1))
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("seed", range(6))
-def test_step1_step2_timing_law_identity(variant, seed):
+@pytest.mark.parametrize("seed,n_attackers", [(0, 1), (1, 1), (2, 1), (3, 2), (4, 2), (5, 3)])
+def test_step1_step2_timing_law_identity(variant, seed, n_attackers):
+    """The identity of the module docstring, with one (deltahat_i, What_i) and one
+    eta_a,i per attacker: every attacker's terms sum."""
     ctrl = VARIANTS[variant]
-    plant, p_a, st, pa_dot, N1 = random_state(seed, ctrl)
+    plant, p_a, st, pa_dot, N1 = random_state(seed, ctrl, n_attackers)
     lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
     scale = 1.0 + abs(float(lhs))
     assert abs(float(lhs - rhs)) / scale < 1e-9, (float(lhs), float(rhs))
@@ -166,20 +175,20 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
     V_p' = -K_e eta_e^2 - K_a eta_a^2 - deltahat r(|G_1|)   (eq 18 into 17), plus the
     lambda^2 term of D1 for the default variant."""
     ctrl = VARIANTS[variant]
-    plant, p_a, st, _, _ = random_state(50 + seed, ctrl)
+    plant, p_a, st, _, _ = random_state(50 + seed, ctrl, 1 + seed % 2)
     vo = None if st.observer is None else st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
-    d_a = jnp.linalg.norm(plant.p - p_a)
-    v_d = KN.mission.v_d(st.s, d_a)
+    d_a = jnp.linalg.norm(plant.p - p_a, axis=-1)
+    v_d = KN.mission.speed(st.s, d_a)
     va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
     _, Vp_dot = jax.jvp(
         lambda s, p, q: barrier.composite_barrier(KN.mission, s, p, q),
         (st.s, plant.p, p_a),
         (v_d, sf.alpha_v, va_hat),
     )
-    expected = -GAINS.K_e * sf.eta_e**2 - GAINS.K_a * sf.eta_a**2 - st.delta_hat * robust_gain(sf.G_1 @ sf.G_1, EPS_R)
+    expected = -GAINS.K_e * sf.eta_e**2 - GAINS.K_a * jnp.sum(sf.eta_a**2) - jnp.sum(st.delta_hat * rows_r(sf.G_1))
     if ctrl.feedforward:
-        a0 = jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, d_a) * v_d
+        a0 = jax.jacfwd(KN.mission.path, argnums=0)(st.s, d_a) * v_d
         lam2 = ctrl.regularisation**2
         expected = expected + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
     assert float(Vp_dot) == pytest.approx(float(expected), rel=1e-9, abs=1e-11)
@@ -199,27 +208,30 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     sum leaves Step 1 a residual R <= rho_e + rho_a + 2 eps_r deltahat + slack |row_e|,
     so that k_p V_p' <= -k_p (K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|)) + k_p rho':
     the form V' <= -kappa V + rho of Theorem 5.1."""
-    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed)
-    plant, p_a, st, _, _ = random_state(300 + seed, ctrl)
+    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed, safety_softness=float("inf"))
+    n_att = 1 + seed % 3  # one, two or three attackers: one hard safety row each
+    plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
     vo = st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
     va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
-    _, (Ve_dot, Va_dot) = jax.jvp(
+    _, terms_dot = jax.jvp(
         lambda s_, p_, q: barrier.barrier_terms(KN.mission, s_, p_, q), (st.s, plant.p, p_a), (sf.sigma, sf.alpha_v, va_hat)
     )
-    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a)
+    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a)  # (1 + N, N, 3)
     (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
-    r_e, r_a = (float(robust_gain(G1[i] @ G1[i], EPS_R)) for i in range(2))
-    eta_e, eta_a, dh = float(sf.eta_e), float(sf.eta_a), float(st.delta_hat)
-    assert float(Va_dot) <= g_a * eta_a**2 * (1 - abs(eta_a) / c_a) - dh * r_a + 1e-10
+    dh = np.asarray(st.delta_hat)
+    r = [float(dh @ np.asarray(rows_r(G1[j]))) for j in range(1 + n_att)]  # sum_i deltahat_i r(|G_1,ji|)
+    eta_e, eta_a = float(sf.eta_e), np.asarray(sf.eta_a)
+    for i in range(n_att):
+        assert float(terms_dot[1 + i]) <= g_a * eta_a[i] ** 2 * (1 - abs(eta_a[i]) / c_a) - r[1 + i] + 1e-10
     grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
-    w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.p_d, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a)) ** 2) + EPS_R**2)
+    w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.path, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a, axis=-1)) ** 2) + EPS_R**2)
     g_s_col = (grad_e[0][0] / w) ** 2 if yield_path_speed else 0.0
     row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + g_s_col + EPS_R**2))
     slack = float(sf.slack) * row_e
-    assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - dh * r_e + slack + 1e-10
+    assert float(terms_dot[0]) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r[0] + slack + 1e-10
     R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat))
-    bound = _rho(g_e, GAINS.K_e, c_e) + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * dh + slack
+    bound = _rho(g_e, GAINS.K_e, c_e) + n_att * _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
     assert R <= bound + 1e-10, (R, bound)
 
 
@@ -243,10 +255,11 @@ def test_per_barrier_gives_up_the_tube_not_safety_when_the_two_conflict():
         p_a = p + h * u
         d_a = jnp.linalg.norm(p - p_a)
     n = SC.design.rbf.n
+    p_a = p_a[None]
     st = CompositeBarrierState(
-        s=s, sdot=jnp.asarray(1.0), W_hat=jnp.zeros((n, 3)), delta_hat=jnp.asarray(0.0),
+        s=s, sdot=jnp.asarray(1.0), W_hat=jnp.zeros((1, n, 3)), delta_hat=jnp.zeros(1),
         mu_m_hat=jnp.asarray(0.0), attitude=_attitude_init(ctrl),
-        observer=ObserverState(p_a_hat=p_a, v_a_hat=-3.0 * u, a_a_hat=jnp.zeros(3)),
+        observer=ObserverState(p_a_hat=p_a, v_a_hat=-3.0 * u[None], a_a_hat=jnp.zeros((1, 3))),
     )
     vo = st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, p, p_a, st.W_hat, st.delta_hat, vo)
@@ -254,7 +267,7 @@ def test_per_barrier_gives_up_the_tube_not_safety_when_the_two_conflict():
         lambda s_, p_, q: barrier.barrier_terms(mission, s_, p_, q), (s, p, p_a), (sf.sigma, sf.alpha_v, vo)
     )
     g_a, c_a = ctrl.growth[1], ctrl.ceiling[1]
-    eta_a = float(sf.eta_a)
+    eta_a = float(sf.eta_a[0])
     assert float(Va_dot) == pytest.approx(g_a * eta_a**2 * (1 - eta_a / c_a), rel=1e-8)
     assert float(sf.slack) > 0.1, float(sf.slack)
     assert float(sf.alpha_v @ u) < -1.0  # it backs away from the closing attacker
@@ -276,19 +289,19 @@ def test_adaptive_weight_law_is_eq30_in_matrix_form(variant):
     """What' = -n_wa B_a c^T - sigma_wa What with c = k_p G_1 - H_a^T z_v - z_s v_d,da e_a
     (k_p = 1 as printed; D4 weights the G_1 term)."""
     ctrl = VARIANTS[variant]
-    plant, p_a, st, _, _ = random_state(7, ctrl)
+    plant, p_a, st, _, _ = random_state(7, ctrl, 2)
     out = _call(ctrl, plant, p_a, st)
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat)
     E_a = plant.p - p_a
-    d_a = jnp.linalg.norm(E_a)
-    vd_da = jax.grad(KN.mission.v_d, argnums=1)(st.s, d_a)
+    d_a = jnp.linalg.norm(E_a, axis=-1)
+    vd_da = jax.grad(KN.mission.speed, argnums=1)(st.s, d_a)  # (N,): through the nearest-threat distance
     H_a = -jax.jacfwd(lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat).alpha_v)(p_a)
     z_v = plant.v - sf.alpha_v
-    z_s = st.sdot - KN.mission.v_d(st.s, d_a)
-    c = ctrl.k_p(KN) * sf.G_1 - H_a.T @ z_v - z_s * vd_da * E_a / d_a
-    B_a = SC.design.rbf.basis(E_a)
-    expected = -GAINS.n_wa * jnp.outer(B_a, c) - GAINS.sigma_wa * st.W_hat
-    np.testing.assert_allclose(out.state_dot.W_hat, expected, rtol=1e-10, atol=1e-12)
+    z_s = st.sdot - KN.mission.speed(st.s, d_a)
+    for i in range(2):  # attacker i's own network, What_i' = -n_wa B_a(Z_a,i) c_i^T - sigma_wa What_i
+        c = ctrl.k_p(KN) * sf.G_1[i] - H_a[:, i].T @ z_v - z_s * vd_da[i] * E_a[i] / d_a[i]
+        expected = -GAINS.n_wa * jnp.outer(SC.design.rbf.basis(E_a[i]), c) - GAINS.sigma_wa * st.W_hat[i]
+        np.testing.assert_allclose(out.state_dot.W_hat[i], expected, rtol=1e-10, atol=1e-12)
 
 
 def test_printed_and_default_variants_are_named():

@@ -304,7 +304,7 @@ def test_missing_section_entirely(tmp_path, capsys, paper_text):
     path = _write(tmp_path, paper_text[:start] + paper_text[end:])
     rc, err = _check_rc(capsys, path)
     assert rc == 2
-    assert "field attacker: missing section [attacker]; allowed: a table with keys v_a, p_a0" in err
+    assert "the scenario has no attacker; allowed: one [attacker] table, or an [[attackers]] list of them" in err
 
 
 def test_missing_key(tmp_path, capsys, paper_text):

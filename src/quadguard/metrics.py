@@ -174,7 +174,7 @@ def _critical_point_at(result: SimulationResult, i: int) -> dict[str, Any]:
     import jax.numpy as jnp
 
     S = result.signals
-    cp = critical_point(result.scenario.mission, jnp.asarray(S["s"][i]), jnp.asarray(S["p"][i]), jnp.asarray(S["p_a"][i]))
+    cp = critical_point(result.scenario.mission, jnp.asarray(S["s"][i]), jnp.asarray(S["p"][i]), jnp.asarray(S["p_a"][i]))  # p_a[i]: (N, 3)
     eig = [float(x) for x in np.asarray(cp.hessian_eigenvalues)]
     balance = float(cp.balance)
     kind = None
@@ -218,7 +218,7 @@ def summary(result: SimulationResult) -> dict[str, Any]:
         "min_upper_margin": _f(S["margin_upper"].min()),
         "min_lower_margin": _f(S["margin_lower"].min()),
         "min_d_a": _f(S["d_a"].min()),
-        "t_min_d_a": float(t[np.argmin(S["d_a"])]),
+        "t_min_d_a": float(t[np.argmin(S["d_a"].min(axis=1))]),
         "final_tracking_error": _f(S["d_e"][-1]),
         "final_speed_error": _f(abs(S["sdot"][-1] - S["v_d"][-1])),
         "final_thrust": _f(S["F"][-1]),
@@ -251,6 +251,15 @@ def summary(result: SimulationResult) -> dict[str, Any]:
         # continuous-time control (rate_hz null), or sampled-data with its output held
         "control": {"rate_hz": sc.control.rate_hz, "substeps": sc.control.substeps if sc.control.rate_hz else None},
     }
+    # each attacker's own figures (d_a,i - Omega_a,i, closest approach)
+    out["attackers"] = [
+        {
+            "min_safety_margin": _f(S["margin_safety_i"][:, i].min()),
+            "min_d_a": _f(S["d_a"][:, i].min()),
+            "t_min_d_a": float(t[np.argmin(S["d_a"][:, i])]),
+        }
+        for i in range(S["d_a"].shape[1])
+    ]
     if "ctrl_u3" in S:
         out["min_u3"] = _f(S["ctrl_u3"].min())
     if result.violation is not None:

@@ -42,17 +42,17 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, PyTree
 
-from quadguard.control.barrier import geometry, margins
+from quadguard.control.barrier import geometry, margins, safety_margins
 from quadguard.control.base import AbstractController
 from quadguard.model.rigid_body import PlantState, plant_vector_field
 from quadguard.model.sensing import DelayLine
-from quadguard.scenario.spec import Scenario, check_control, check_feasible
+from quadguard.scenario.spec import Scenario, attacker_velocities, check_control, check_feasible
 
 Scalar = Float[Array, ""]
 
 MARGIN_NAMES = ("safety", "upper", "lower", "bound")
 MARGIN_TEXT = {
-    "safety": "safety constraint d_a > Omega_a(s) (eq 8)",
+    "safety": "safety constraint d_a > Omega_a(s) (eq 8)",  # (the nearest threat's, with several attackers)
     "upper": "performance constraint d_e < Omega_H(s, d_a) (eq 10)",
     "lower": "performance constraint d_e > eps (eq 11)",
     "bound": "barrier domain Omega_H(s, d_a) > 2 eps",
@@ -63,7 +63,7 @@ class ClosedLoopState(eqx.Module):
     """Everything that is integrated: plant, attacker position, controller state."""
 
     plant: PlantState
-    p_a: Float[Array, "3"]
+    p_a: Float[Array, "N 3"]  # the attackers' positions, one row each
     controller: PyTree
     rotors: Float[Array, "4"] | None = None  # rotor thrusts, N (with a rotor model)
 
@@ -80,7 +80,7 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     plant = scenario.plant
     F, tau, rotors_dot = plant.deliver(out.F, out.tau, y.rotors)
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
-    p_a_dot = scenario.attacker.velocity(y.plant.p - y.p_a)
+    p_a_dot = attacker_velocities(scenario.attackers, y.plant.p, y.p_a)
     return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot, rotors=rotors_dot)
 
 
@@ -90,7 +90,7 @@ def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedL
     ic = scenario.initial
     y = ClosedLoopState(
         plant=PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0),
-        p_a=scenario.attacker.p_a0,
+        p_a=scenario.p_a0,
         controller=controller.init(scenario),
     )
     rotors = scenario.plant.rotors
@@ -245,7 +245,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
     n_save = ts.shape[0]
-    knowledge, plant, attacker = scenario.knowledge, scenario.plant, scenario.attacker
+    knowledge, plant, attackers = scenario.knowledge, scenario.plant, scenario.attackers
     n_flags = len(MARGIN_NAMES) + 2
 
     wind = scenario.wind
@@ -259,7 +259,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         F, tau, thrusts_dot = plant.deliver(F_cmd, tau_cmd, thrusts)
         return (
             plant_vector_field(ps, F, tau, plant.m, plant.g, plant.J, N1, plant.N2(t)),
-            attacker.velocity(ps.p - p_a),
+            attacker_velocities(attackers, ps.p, p_a),
             thrusts_dot,
         )
 
@@ -381,8 +381,9 @@ def outputs(
         "d_e": geo.d_e,
         "Omega_a": geo.Omega_a,
         "Omega_H": geo.Omega_H,
-        "eps": jnp.broadcast_to(scenario.mission.eps, geo.d_a.shape),
+        "eps": jnp.broadcast_to(scenario.mission.eps, geo.d_e.shape),
         **{f"margin_{k}": v for k, v in marg.items()},
+        "margin_safety_i": safety_margins(geo),
         **{f"ctrl_{k}": v for k, v in out.signals.items()},
     }
     if scenario.obstacles:
@@ -536,6 +537,9 @@ def to_result(
     signals = jax.tree_util.tree_map(
         np.asarray, _trajectory_outputs_jit(scenario, controller, jnp.asarray(ts), ys, seen)
     )
+    if violation is not None and violation.constraint == "safety" and scenario.n_attackers > 1 and ts.size:
+        who = int(np.argmin(signals["margin_safety_i"][-1]))  # the attacker whose margin closed
+        violation = dataclasses.replace(violation, description=f"{violation.description} for attacker {who + 1}")
     return SimulationResult(
         scenario=scenario,
         controller=controller,

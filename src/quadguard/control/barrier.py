@@ -12,6 +12,12 @@ With ``d_a = |p - p_a|``, ``p_d = p_d(s, d_a)``, ``d_e = |p - p_d|``,
 
     g_s = dV_p/ds,   G_2 = grad_p V_p,   G_1 = -grad_{p_a} V_p.
 
+With N attackers ``p_a`` is ``(N, 3)``, one row per attacker: the composite barrier
+carries one safety term per attacker, ``V_p = 1/2 eta_e^2 + sum_i 1/2 eta_a,i^2`` with
+``eta_a,i = 1/(d_a,i - Omega_a,i(s))``, ``p_d``, ``v_d`` and ``Omega_H`` see the
+nearest-threat distance (:meth:`~quadguard.scenario.spec.Mission.threat`), and
+``G_1 = -grad_{p_a} V_p`` is ``(N, 3)``: row i multiplies attacker i's velocity in (16).
+
 Those are computed here by ``jax.grad``: the printed (16) has two typos (``d eta_e``
 for ``d eta_a`` in ``g_s`` and in ``G_1``, see docs/deviations.md) that the gradient
 reading makes moot, and a user-defined path or constraint needs no hand derivation.
@@ -32,24 +38,27 @@ Vec3 = Float[Array, "3"]
 
 
 class Geometry(NamedTuple):
-    """Distances and constraint values at one instant."""
+    """Distances and constraint values at one instant (N attackers)."""
 
-    d_a: Scalar  # attacker distance |p - p_a|             (7)
+    d_a: Float[Array, " N"]  # attacker distances |p - p_a,i|         (7)
     p_d: Vec3  # desired position p_d(s, d_a)
     d_e: Scalar  # tracking distance |p - p_d|              (9)
-    Omega_a: Scalar  # safety bound Omega_a(s)                   (8)
+    Omega_a: Float[Array, " N"]  # safety bounds Omega_a,i(s)         (8)
     Omega_H: Scalar  # performance bound Omega_H(s, d_a)         (10)
 
 
-def geometry(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Geometry:
-    d_a = jnp.linalg.norm(p - p_a)
-    p_d = mission.p_d(s, d_a)
+def geometry(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Geometry:
+    """The distances and bounds for the vehicle at ``p`` and the attackers at ``p_a``
+    (``(N, 3)``; a single attacker may be given as a 3-vector)."""
+    p_a = jnp.reshape(p_a, (-1, 3))
+    d_a = jnp.linalg.norm(p - p_a, axis=-1)
+    p_d = mission.path(s, d_a)
     return Geometry(
         d_a=d_a,
         p_d=p_d,
         d_e=jnp.linalg.norm(p - p_d),
-        Omega_a=mission.Omega_a(s),
-        Omega_H=mission.Omega_H(s, d_a),
+        Omega_a=mission.bounds_a(s, p_a.shape[0]),
+        Omega_H=mission.bound_H(s, d_a),
     )
 
 
@@ -66,16 +75,17 @@ def eta_a(d_a: Scalar, Omega_a: Scalar) -> Scalar:
     return 1.0 / (d_a - Omega_a)
 
 
-def barrier_terms(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Float[Array, "2"]:
-    """The two terms of eq (15), ``(eta_e^2/2, eta_a^2/2)``: tracking, then safety."""
+def barrier_terms(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Float[Array, " 1+N"]:
+    """The terms of eq (15), ``(eta_e^2/2, eta_a,1^2/2, ..., eta_a,N^2/2)``: tracking,
+    then safety, one per attacker."""
     geo = geometry(mission, s, p, p_a)
-    return jnp.stack([0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2, 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2])
+    return jnp.concatenate([(0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2)[None], 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2])
 
 
-def composite_barrier(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> Scalar:
+def composite_barrier(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Scalar:
     """V_p(s, p, p_a) of eq (15)."""
-    V_e, V_a = barrier_terms(mission, s, p, p_a)
-    return V_e + V_a
+    terms = barrier_terms(mission, s, p, p_a)
+    return terms[0] + jnp.sum(terms[1:])
 
 
 class BarrierGradients(NamedTuple):
@@ -84,10 +94,10 @@ class BarrierGradients(NamedTuple):
     V_p: Scalar
     g_s: Scalar  # dV_p/ds
     G_2: Vec3  # grad_p V_p
-    G_1: Vec3  # -grad_{p_a} V_p
+    G_1: Float[Array, "N 3"]  # -grad_{p_a} V_p, one row per attacker
 
 
-def barrier_gradients(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> BarrierGradients:
+def barrier_gradients(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> BarrierGradients:
     """(V_p, g_s, G_2, G_1) by reverse-mode differentiation of :func:`composite_barrier`."""
     V_p, (g_s, G_2, minus_G_1) = jax.value_and_grad(composite_barrier, argnums=(1, 2, 3))(
         mission, s, p, p_a
@@ -115,10 +125,14 @@ def critical_point(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> CriticalP
     point is a local *minimum* of ``V_p`` in ``p`` with ``V_p > 0``: moving sideways by
     ``h`` changes ``V_p`` by ``|G_e| (1/d_e - 1/d_a) h^2 / 2 > 0`` for ``d_e < d_a``.
     """
-    G_e, G_a = jax.jacfwd(barrier_terms, argnums=2)(mission, s, p, p_a)
+    p_a = jnp.reshape(p_a, (-1, 3))
+    grads = jax.jacfwd(barrier_terms, argnums=2)(mission, s, p, p_a)
+    G_e, G_a = grads[0], jnp.sum(grads[1:], axis=0)
     H = jax.hessian(composite_barrier, argnums=2)(mission, s, p, p_a)
     G_2 = G_e + G_a
-    to_pd, to_pa = mission.p_d(s, jnp.linalg.norm(p - p_a)) - p, p_a - p
+    geo = geometry(mission, s, p, p_a)
+    nearest = jnp.argmin(geo.d_a - geo.Omega_a)  # with several attackers: the nearest threat's direction
+    to_pd, to_pa = geo.p_d - p, p_a[nearest] - p
     return CriticalPoint(
         V_p=composite_barrier(mission, s, p, p_a),
         G_2_norm=jnp.linalg.norm(G_2),
@@ -131,17 +145,24 @@ def critical_point(mission: Mission, s: Scalar, p: Vec3, p_a: Vec3) -> CriticalP
 def margins(geo: Geometry, eps: Scalar) -> dict[str, Scalar]:
     """Signed constraint margins; all positive inside the admissible set.
 
-    * ``safety``: d_a - Omega_a(s)                         (eq 8)
+    * ``safety``: d_a - Omega_a(s)                         (eq 8); with several
+      attackers the nearest threat's, ``min_i d_a,i - Omega_a,i(s)``
+      (:func:`safety_margins` has each)
     * ``upper``:  Omega_H(s, d_a) - d_e                    (eq 10)
     * ``lower``:  d_e - eps                                (eq 11)
     * ``bound``:  Omega_H(s, d_a) - 2 eps, the barrier's own domain (Omega_H2 > 0)
     """
     return {
-        "safety": geo.d_a - geo.Omega_a,
+        "safety": jnp.min(safety_margins(geo)),
         "upper": geo.Omega_H - geo.d_e,
         "lower": geo.d_e - eps,
         "bound": geo.Omega_H - 2.0 * eps,
     }
+
+
+def safety_margins(geo: Geometry) -> Float[Array, " N"]:
+    """``d_a,i - Omega_a,i(s)``, one per attacker (eq 8)."""
+    return geo.d_a - geo.Omega_a
 
 
 def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.0, n: int = 401) -> Scalar:
@@ -159,14 +180,30 @@ def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.
     exact when ``p_d`` does not depend on ``d_a``. A positive value is certified (the
     point on the ray is admissible); a negative one means no admissible point lies on
     that ray.
+
+    With several attackers the search runs along the ray from each attacker through
+    ``p_d`` and keeps every attacker's safety margin; the largest value found is a
+    certified lower bound of the room (no longer the exact maximum).
     """
-    Omega_a = mission.Omega_a(s)
+    p_a = jnp.reshape(p_a, (-1, 3))
+    n_att = p_a.shape[0]
+    Omega_a = mission.bounds_a(s, n_att)
     r = jnp.linspace(0.0, r_max, n)
 
-    def at(r_):
-        d_a = jnp.linalg.norm(mission.p_d(s, jnp.asarray(10.0)) - p_a) + r_
-        for _ in range(3):
-            d_a = jnp.linalg.norm(mission.p_d(s, d_a) - p_a) + r_
-        return jnp.minimum(jnp.minimum(d_a - Omega_a, mission.Omega_H(s, d_a) - r_), r_ - mission.eps)
+    def at(i, r_):
+        # on the ray from attacker i through p_d, at r_ from p_d: d_a,i = |p_d - p_a,i| + r_
+        # exactly (the triangle inequality's equality case), the others from the point
+        def distances(d_a):
+            p_d = mission.path(s, d_a)
+            ray = p_d - p_a[i]
+            length = jnp.linalg.norm(ray)
+            u = jnp.where(length > 0, ray / jnp.where(length > 0, length, 1.0), jnp.array([1.0, 0.0, 0.0]))
+            d = jnp.linalg.norm(p_d + r_ * u - p_a, axis=-1)
+            return d.at[i].set(length + r_)
 
-    return jnp.max(jax.vmap(at)(r))
+        d_a = distances(jnp.full(n_att, 10.0))
+        for _ in range(3):
+            d_a = distances(d_a)
+        return jnp.minimum(jnp.minimum(jnp.min(d_a - Omega_a), mission.bound_H(s, d_a) - r_), r_ - mission.eps)
+
+    return jnp.max(jax.vmap(lambda i: jax.vmap(lambda r_: at(i, r_))(r))(jnp.arange(n_att)))

@@ -62,9 +62,9 @@ class AbstractController(eqx.Module):
 
     @abc.abstractmethod
     def __call__(
-        self, t: Scalar, plant: PlantState, p_a: Vec3, state: PyTree, knowledge: Knowledge
+        self, t: Scalar, plant: PlantState, p_a: Float[Array, "N 3"], state: PyTree, knowledge: Knowledge
     ) -> ControlOutput:
-        """The control law at time t."""
+        """The control law at time t; ``p_a`` holds the measured attacker positions, one row each."""
 
 
 # --- what every controller shares: the attitude stage and the filter start ----------
@@ -111,5 +111,5 @@ def start_command_filter(controller: AbstractController, scenario: Scenario, sta
     import equinox as eqx
     import jax.numpy as jnp
 
-    out = controller(jnp.asarray(0.0), initial_plant(scenario), scenario.attacker.p_a0, state, scenario.knowledge)
+    out = controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge)
     return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)

@@ -179,9 +179,9 @@ class CBFQPState(eqx.Module):
 
     s: Scalar
     sdot: Scalar
-    p_a_hat: Vec3  # observer estimate of the attacker position
-    v_a_hat: Vec3  # ... of its velocity
-    a_a_hat: Vec3  # ... of its acceleration
+    p_a_hat: Float[Array, "N 3"]  # observer estimates of the attackers' positions
+    v_a_hat: Float[Array, "N 3"]  # ... of their velocities
+    a_a_hat: Float[Array, "N 3"]  # ... of their accelerations
     attitude: AttitudeState
 
 
@@ -243,12 +243,12 @@ class CBFQP(AbstractController):
         hi = jnp.stack([F_max / 2, F_max / 2, F_max / jnp.sqrt(2.0)])
         return lo, hi
 
-    def nominal(self, knowledge: Knowledge, s: Scalar, sdot: Scalar, p: Vec3, v: Vec3, p_a: Vec3) -> Vec3:
+    def nominal(self, knowledge: Knowledge, s: Scalar, sdot: Scalar, p: Vec3, v: Vec3, p_a: Float[Array, "N 3"]) -> Vec3:
         """The nominal thrust vector ``u_nom = m (g e_z - a_nom)``."""
         mission = knowledge.mission
-        d_a = jnp.linalg.norm(p - p_a)
-        p_d = mission.p_d(s, d_a)
-        dpd_ds = jax.jacfwd(mission.p_d, argnums=0)(s, d_a)
+        d_a = jnp.linalg.norm(p - p_a, axis=-1)
+        p_d = mission.path(s, d_a)
+        dpd_ds = jax.jacfwd(mission.path, argnums=0)(s, d_a)
         a_nom = -self.k_p * (p - p_d) - self.k_d * (v - dpd_ds * sdot)
         return knowledge.m * (knowledge.g * E_Z - a_nom)
 
@@ -263,12 +263,14 @@ class CBFQP(AbstractController):
         p_a: Vec3,
         v_a: Vec3,
         a_a: Vec3,
+        i: int = 0,
+        n: int = 1,
     ) -> CBFConstraint:
-        """The HOCBF inequality as ``a^T u <= b`` (module docstring)."""
+        """The HOCBF inequality of attacker ``i`` of ``n`` as ``a^T u <= b`` (module docstring)."""
         mission, m, g = knowledge.mission, knowledge.m, knowledge.g
 
         def h_fn(s_, p_, pa_):
-            return jnp.linalg.norm(p_ - pa_) - mission.Omega_a(s_)
+            return jnp.linalg.norm(p_ - pa_) - mission.bounds_a(s_, n)[i]
 
         def hdot_fn(s_, p_, pa_, sd_, v_, va_):
             return jax.jvp(h_fn, (s_, p_, pa_), (sd_, v_, va_))[1]
@@ -289,9 +291,9 @@ class CBFQP(AbstractController):
         state = CBFQPState(
             s=ic.s0,
             sdot=initial_path_speed(scenario),
-            p_a_hat=scenario.attacker.p_a0,
-            v_a_hat=jnp.zeros(3),
-            a_a_hat=jnp.zeros(3),
+            p_a_hat=scenario.p_a0,
+            v_a_hat=jnp.zeros_like(scenario.p_a0),
+            a_a_hat=jnp.zeros_like(scenario.p_a0),
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
         )
         return start_command_filter(self, scenario, state)
@@ -300,14 +302,13 @@ class CBFQP(AbstractController):
         self,
         t: Scalar,
         plant: PlantState,
-        p_a: Vec3,
+        p_a: Float[Array, "N 3"],
         state: CBFQPState,
         knowledge: Knowledge,
     ) -> ControlOutput:
         mission, design = knowledge.mission, knowledge.design
         s, sdot, p, v = state.s, state.sdot, plant.p, plant.v
-        d_a = jnp.linalg.norm(p - p_a)
-        v_d = mission.v_d(s, d_a)
+        v_d = mission.speed(s, jnp.linalg.norm(p - p_a, axis=-1))
         sddot = -design.position.K_s * (sdot - v_d)
 
         # attacker observer (velocity and acceleration from positions)
@@ -316,7 +317,13 @@ class CBFQP(AbstractController):
         )
 
         u_nom = self.nominal(knowledge, s, sdot, p, v, p_a)
-        row = self.constraint(knowledge, s, sdot, sddot, p, v, p_a, state.v_a_hat, state.a_a_hat)
+        n = p_a.shape[0]
+        rows = [
+            self.constraint(knowledge, s, sdot, sddot, p, v, p_a[i], state.v_a_hat[i], state.a_a_hat[i], i, n)
+            for i in range(n)
+        ]
+        nearest = jnp.argmin(jnp.stack([r.h for r in rows]))  # the nearest threat's row
+        row = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs)[nearest], *rows)
         lo, hi = self.thrust_box(knowledge.m, knowledge.g)
         qp = project_box_halfspace(u_nom, row.a, row.b, lo, hi)
         u = qp.u

@@ -75,26 +75,41 @@ Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
 
 
+#: D7's default weight of each safety row's slack with several attackers (against the
+#: tracking row's 1): the safety rows yield only where they exclude each other
+SAFETY_WEIGHT = 1e3
+
+
 class CompositeBarrierState(eqx.Module):
     """Controller state: path parameter, position-loop estimates, attitude loop."""
 
     s: Scalar
     sdot: Scalar
-    W_hat: Float[Array, "n 3"]  # RBF weights What (n x 3)            (30)
-    delta_hat: Scalar  # bound of the RBF approximation error     (29)
+    W_hat: Float[Array, "N n 3"]  # RBF weights What_i (n x 3), one per attacker   (30)
+    delta_hat: Float[Array, " N"]  # bounds of the RBF approximation errors   (29)
     mu_m_hat: Scalar  # bound of the attitude-lag/N_1 term       (31)
     attitude: AttitudeState
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
+
+
+def _pairs(A: Float[Array, "N 3"], B: Float[Array, "N 3"]) -> Scalar:
+    """``sum_i A_i^T B_i``: the attackers' terms of (16), e.g. ``G_1^T vhat_a``."""
+    return A.ravel() @ B.ravel()
+
+
+def _row_dots(A: Float[Array, "N 3"], B: Float[Array, "N 3"]) -> Float[Array, " N"]:
+    """``(A_1^T B_1, ..., A_N^T B_N)``, one term per attacker."""
+    return jnp.stack([a @ b for a, b in zip(A, B)])
 
 
 class StabilisingFunction(NamedTuple):
     alpha_v: Vec3
     sigma: Scalar  # the path-speed reference sdot tracks: v_d(s, d_a), or D7's QP choice
     eta_e: Scalar
-    eta_a: Scalar
+    eta_a: Float[Array, " N"]
     V_p: Scalar
     g_s: Scalar
-    G_1: Vec3
+    G_1: Float[Array, "N 3"]
     G_2: Vec3
     N: Scalar  # the bracket of (18): the decrease of V_p demanded
     slack: Scalar  # D7: how far the tracking row is given up to safety (m/s); 0 otherwise
@@ -134,6 +149,7 @@ class CompositeBarrier(AbstractController):
     growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
+    safety_softness: float | None = eqx.field(static=True, default=None)
     yield_path_speed: bool = eqx.field(static=True, default=False)
     observer: AttackerObserver = AttackerObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
@@ -197,12 +213,13 @@ class CompositeBarrier(AbstractController):
         return jnp.asarray(self.barrier_weight, dtype=jnp.float64)
 
     def attacker_velocity_estimate(
-        self, knowledge: Knowledge, p: Vec3, p_a: Vec3, W_hat: Float[Array, "n 3"], v_a_obs: Vec3 | None
-    ) -> Vec3:
-        """``What^T B_a(p - p_a)`` (the paper's RBF estimate), or the observer's (D6)."""
+        self, knowledge: Knowledge, p: Vec3, p_a: Float[Array, "N 3"], W_hat: Float[Array, "N n 3"], v_a_obs
+    ) -> Float[Array, "N 3"]:
+        """``What_i^T B_a(p - p_a,i)`` for each attacker (the paper's RBF estimate), or the observer's (D6)."""
         if self.attacker_velocity == "observer":
             return v_a_obs
-        return W_hat.T @ knowledge.design.rbf.basis(p - p_a)
+        rbf = knowledge.design.rbf
+        return jnp.stack([W_hat[i].T @ rbf.basis(p - p_a[i]) for i in range(p_a.shape[0])])
 
     # --- Step 1 -------------------------------------------------------------------
 
@@ -211,10 +228,10 @@ class CompositeBarrier(AbstractController):
         knowledge: Knowledge,
         s: Scalar,
         p: Vec3,
-        p_a: Vec3,
-        W_hat: Float[Array, "n 3"],
-        delta_hat: Scalar,
-        v_a_obs: Vec3 | None = None,
+        p_a: Float[Array, "N 3"],
+        W_hat: Float[Array, "N n 3"],
+        delta_hat: Float[Array, " N"],
+        v_a_obs: Float[Array, "N 3"] | None = None,
     ) -> StabilisingFunction:
         """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1.
 
@@ -233,17 +250,17 @@ class CompositeBarrier(AbstractController):
             bg = barrier_gradients(mission, s, p, p_a)
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         e_a = eta_a(geo.d_a, geo.Omega_a)
-        v_d = mission.v_d(s, geo.d_a)
+        v_d = mission.speed(s, geo.d_a)
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_a_obs)
         N = (
             -gains.K_e * e_e**2
-            - gains.K_a * e_a**2
+            - gains.K_a * jnp.sum(e_a**2)
             - bg.g_s * v_d
-            + bg.G_1 @ va_hat
-            - delta_hat * robust_gain(bg.G_1 @ bg.G_1, eps_r)
+            + _pairs(bg.G_1, va_hat)
+            - jnp.sum(delta_hat * robust_gain(_row_dots(bg.G_1, bg.G_1), eps_r))
         )
         if self.feedforward:
-            a0 = jax.jacfwd(mission.p_d, argnums=0)(s, geo.d_a) * v_d
+            a0 = jax.jacfwd(mission.path, argnums=0)(s, geo.d_a) * v_d
         else:
             a0 = jnp.zeros(3)
         if self.step1 == "composite":
@@ -269,6 +286,15 @@ class CompositeBarrier(AbstractController):
         (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18))."""
         return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2)
 
+    def _safety_weight(self, n_attackers: int) -> float:
+        """D7's weight of a safety row's slack: ``safety_softness``, or by default hard
+        (``inf``) for one attacker and ``SAFETY_WEIGHT`` for several, whose hard rows
+        can exclude each other (a pincer: two attackers closing from opposite sides
+        ask for decrease along opposite directions, ``b_1 + b_2 < 0``)."""
+        if self.safety_softness is not None:
+            return self.safety_softness
+        return float("inf") if n_attackers == 1 else SAFETY_WEIGHT
+
     def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
 
@@ -282,25 +308,29 @@ class CompositeBarrier(AbstractController):
         Returns (alpha_v, sigma, delta)."""
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
-        J_s, J_p, J_pa = per_barrier
-        G_1 = -J_pa  # rows: tracking, safety
-        K = jnp.stack([jnp.asarray(gains.K_e), jnp.asarray(gains.K_a)])
-        eta = jnp.stack([e_e, e_a])
-        gamma = jnp.asarray(self.growth, dtype=jnp.float64)
-        c = jnp.asarray(self.ceiling, dtype=jnp.float64)
-        comp = G_1 @ va_hat - delta_hat * robust_gain(jnp.sum(G_1**2, axis=1), eps_r)
+        J_s, J_p, J_pa = per_barrier  # rows: tracking, then one safety row per attacker
+        m = J_s.shape[0]
+        G_1 = -J_pa.reshape(m, -1)  # row j: -d(eta_j^2/2)/dp_a, every attacker's block side by side
+        K = jnp.stack([jnp.asarray(gains.K_e)] + [jnp.asarray(gains.K_a)] * (m - 1))
+        eta = jnp.concatenate([e_e[None], e_a])
+        gamma = jnp.asarray(self.growth[:1] + self.growth[1:] * (m - 1), dtype=jnp.float64)
+        c = jnp.asarray(self.ceiling[:1] + self.ceiling[1:] * (m - 1), dtype=jnp.float64)
+        # deltahat_i r(|G_1,ji|): each attacker's robust term in each row
+        G_1_blocks = G_1.reshape(m, -1, 3)
+        robust = jnp.stack([delta_hat @ robust_gain(jnp.sum(G_1_blocks[j] ** 2, axis=1), eps_r) for j in range(m)])
+        comp = G_1 @ va_hat.ravel() - robust
         alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0])
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.yield_path_speed:
             # the decision is (alpha_v, w sigma), w = |dp_d/ds|: the path speed in m/s
-            w = jnp.sqrt(jnp.sum(jax.jacfwd(mission.p_d, argnums=0)(s, d_a) ** 2) + eps_r**2)
+            w = jnp.sqrt(jnp.sum(jax.jacfwd(mission.path, argnums=0)(s, d_a) ** 2) + eps_r**2)
             rows = jnp.concatenate([J_p, (J_s / w)[:, None]], axis=1)
             x0 = jnp.concatenate([alpha_e, (w * v_d)[None]])
         else:
             rows, x0, allowed = J_p, alpha_e, allowed - J_s * v_d
         scale = jnp.sqrt(jnp.sum(rows**2, axis=1) + eps_r**2)
         sol = project_rows(
-            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf])
+            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness] + [self._safety_weight(m - 1)] * (m - 1))
         )
         sigma = sol.x[3] / w if self.yield_path_speed else v_d
         return sol.x[:3], sigma, sol.slack[0]
@@ -309,16 +339,16 @@ class CompositeBarrier(AbstractController):
 
     def init(self, scenario: Scenario) -> CompositeBarrierState:
         ic = scenario.initial
-        n = scenario.design.rbf.n
+        n, n_att = scenario.design.rbf.n, scenario.n_attackers
         W0 = jnp.zeros((n, 3)) if ic.W_hat0 is None else jnp.asarray(ic.W_hat0, dtype=jnp.float64)
         state = CompositeBarrierState(
             s=ic.s0,
             sdot=initial_path_speed(scenario),
-            W_hat=W0,
-            delta_hat=ic.delta_hat0,
+            W_hat=jnp.broadcast_to(W0, (n_att, n, 3)),  # every attacker's network starts at W_hat0
+            delta_hat=jnp.broadcast_to(ic.delta_hat0, (n_att,)),
             mu_m_hat=ic.mu_m_hat0,
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
-            observer=self.observer.init(scenario.attacker.p_a0) if self.attacker_velocity == "observer" else None,
+            observer=self.observer.init(scenario.p_a0) if self.attacker_velocity == "observer" else None,
         )
         return start_command_filter(self, scenario, state)
 
@@ -326,7 +356,7 @@ class CompositeBarrier(AbstractController):
         self,
         t: Scalar,
         plant: PlantState,
-        p_a: Vec3,
+        p_a: Float[Array, "N 3"],
         state: CompositeBarrierState,
         knowledge: Knowledge,
     ) -> ControlOutput:
@@ -348,26 +378,26 @@ class CompositeBarrier(AbstractController):
         ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
             ref_fn, argnums=(0, 1, 2), has_aux=True
         )(s, p, p_a, W_hat, delta_hat, v_obs)
-        H_a = -dalpha_dpa
+        n_att = p_a.shape[0]
+        H_a = -dalpha_dpa  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
         alpha_v, sigma = sf.alpha_v, sf.sigma
 
         E_a = p - p_a
-        B_a = design.rbf.basis(E_a)
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
 
         z_v = v - alpha_v
         z_s = sdot - sigma
-        Ha_T_zv = H_a.T @ z_v
-        zs_sig_pa = z_s * sig_pa  # the coefficient of the attacker-velocity error in V_s'
-        v_d = mission.v_d(s, jnp.linalg.norm(E_a))
+        Ha_T_zv = jnp.stack([H_a[:, i].T @ z_v for i in range(n_att)])  # (N, 3)
+        zs_sig_pa = z_s * sig_pa  # the coefficient of each attacker-velocity error in V_s'
+        v_d = mission.speed(s, jnp.linalg.norm(E_a, axis=-1))
 
-        # Adaptive laws (29)-(31)
+        # Adaptive laws (29)-(31), one (deltahat_i, What_i) per attacker
         delta_dot = (
             gains.n_delta_a
             * (
-                k_p * robust_gain(sf.G_1 @ sf.G_1, eps_r)
-                + robust_gain(Ha_T_zv @ Ha_T_zv, eps_r)
-                + robust_gain(zs_sig_pa @ zs_sig_pa, eps_r)
+                k_p * robust_gain(_row_dots(sf.G_1, sf.G_1), eps_r)
+                + robust_gain(_row_dots(Ha_T_zv, Ha_T_zv), eps_r)
+                + robust_gain(_row_dots(zs_sig_pa, zs_sig_pa), eps_r)
             )
             - gains.sigma_delta_a * delta_hat
         )
@@ -376,7 +406,9 @@ class CompositeBarrier(AbstractController):
             W_dot = jnp.zeros_like(W_hat)
             obs_dot = self.observer(p_a, state.observer)
         else:
-            W_dot = -gains.n_wa * jnp.outer(B_a, c) - gains.sigma_wa * W_hat
+            W_dot = jnp.stack(
+                [-gains.n_wa * jnp.outer(design.rbf.basis(E_a[i]), c[i]) - gains.sigma_wa * W_hat[i] for i in range(n_att)]
+            )
             obs_dot = None
         mu_m_dot = gains.n_mu_m * robust_gain(z_v @ z_v, eps_r) - gains.sigma_mu_m * state.mu_m_hat
 
@@ -389,6 +421,10 @@ class CompositeBarrier(AbstractController):
         )
 
         # Control law (24)
+        H_a_flat = H_a.reshape(3, -1)  # [H_a,1 ... H_a,N]
+        robust_a = sum(
+            delta_hat[i] * (H_a[:, i] @ Ha_T_zv[i]) / jnp.sqrt(Ha_T_zv[i] @ Ha_T_zv[i] + eps_r**2) for i in range(n_att)
+        )
         u_bar = (
             gains.K_v * z_v
             + k_p * sf.G_2
@@ -396,8 +432,8 @@ class CompositeBarrier(AbstractController):
             - h_s * sigma
             - H_p @ v
             - dalpha_estimates
-            + H_a @ va_hat
-            + delta_hat * (H_a @ Ha_T_zv) / jnp.sqrt(Ha_T_zv @ Ha_T_zv + eps_r**2)
+            + H_a_flat @ va_hat.ravel()
+            + robust_a
             + state.mu_m_hat * z_v / jnp.sqrt(z_v @ z_v + eps_r**2)
         )
         u = m * u_bar
@@ -409,9 +445,9 @@ class CompositeBarrier(AbstractController):
             + sig_p @ v
             - k_p * sf.g_s
             + z_v @ h_s
-            + sig_pa @ va_hat
+            + _pairs(sig_pa, va_hat)
             + dsigma_estimates
-            - delta_hat * z_s * (sig_pa @ sig_pa) / jnp.sqrt(zs_sig_pa @ zs_sig_pa + eps_r**2)
+            - jnp.sum(delta_hat * z_s * _row_dots(sig_pa, sig_pa) / jnp.sqrt(_row_dots(zs_sig_pa, zs_sig_pa) + eps_r**2))
         )
 
         # Steps 3-4: attitude extraction and attitude loop
@@ -431,7 +467,7 @@ class CompositeBarrier(AbstractController):
             "eta_a": sf.eta_a,
             "V_p": sf.V_p,
             "g_s": sf.g_s,
-            "G_1_norm": jnp.linalg.norm(sf.G_1),
+            "G_1_norm": jnp.linalg.norm(sf.G_1, axis=-1),
             "G_2_norm": jnp.linalg.norm(sf.G_2),
             "H_p_norm": jnp.linalg.norm(H_p),
             "alpha_v_norm": jnp.linalg.norm(alpha_v),

@@ -40,8 +40,8 @@ class AttackerObserver(eqx.Module):
             raise ValueError(f"AttackerObserver.bandwidth must be positive; got {self.bandwidth!r}")
 
     def init(self, p_a0: Vec3) -> ObserverState:
-        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)
-        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros(3), a_a_hat=jnp.zeros(3))
+        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)  # (3,), or (N, 3): one observer per attacker
+        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
 
     def __call__(self, p_a: Vec3, state: ObserverState) -> ObserverState:
         """The time derivative of the observer state, given the measured ``p_a``."""

@@ -121,15 +121,16 @@ class PotentialField(AbstractController):
         return "default" if mine == paper and self.attitude == AttitudeLoop(integral_damping=0.5) else "custom"
 
     def desired_acceleration(
-        self, knowledge: Knowledge, s: Scalar, sdot: Scalar, p: Vec3, v: Vec3, p_a: Vec3
+        self, knowledge: Knowledge, s: Scalar, sdot: Scalar, p: Vec3, v: Vec3, p_a: Float[Array, "N 3"]
     ) -> tuple[Vec3, Vec3, Vec3]:
-        """``(a_des, a_att, a_rep)``: the total, the attraction + damping part, the repulsion."""
+        """``(a_des, a_att, a_rep)``: the total, the attraction + damping part, the
+        repulsion (summed over the attackers, one point obstacle each)."""
         mission = knowledge.mission
-        d_a = jnp.linalg.norm(p - p_a)
-        p_d = mission.p_d(s, d_a)
-        dpd_ds = jax.jacfwd(mission.p_d, argnums=0)(s, d_a)
+        d_a = jnp.linalg.norm(p - p_a, axis=-1)
+        p_d = mission.path(s, d_a)
+        dpd_ds = jax.jacfwd(mission.path, argnums=0)(s, d_a)
         a_att = -self.kappa_1 * (p - p_d) - self.kappa_2 * (v - dpd_ds * sdot)
-        a_rep = repulsion(p, p_a, self.kappa_obs, self.d_0)
+        a_rep = sum(repulsion(p, p_a[i], self.kappa_obs, self.d_0) for i in range(p_a.shape[0]))
         return a_att + a_rep, a_att, a_rep
 
     # --- interface ----------------------------------------------------------------
@@ -147,15 +148,14 @@ class PotentialField(AbstractController):
         self,
         t: Scalar,
         plant: PlantState,
-        p_a: Vec3,
+        p_a: Float[Array, "N 3"],
         state: PotentialFieldState,
         knowledge: Knowledge,
     ) -> ControlOutput:
         mission, design = knowledge.mission, knowledge.design
         m, g = knowledge.m, knowledge.g
         s, sdot = state.s, state.sdot
-        d_a = jnp.linalg.norm(plant.p - p_a)
-        v_d = mission.v_d(s, d_a)
+        v_d = mission.speed(s, jnp.linalg.norm(plant.p - p_a, axis=-1))
 
         a_des, a_att, a_rep = self.desired_acceleration(knowledge, s, sdot, plant.p, plant.v, p_a)
         u = m * (g * E_Z - a_des)

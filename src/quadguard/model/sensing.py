@@ -43,31 +43,34 @@ class Sensing(eqx.Module):
     delay_samples: int = eqx.field(static=True, default=0)
     seed: Int[Array, ""] = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.uint32), default=0)
 
-    def measure(self, k: Int[Array, ""], plant: PlantState, p_a: Vec3) -> tuple[PlantState, Vec3]:
-        """The noisy measurement taken at sample ``k`` (before any delay)."""
+    def measure(self, k: Int[Array, ""], plant: PlantState, p_a: Float[Array, "N 3"]) -> tuple[PlantState, Float[Array, "N 3"]]:
+        """The noisy measurement taken at sample ``k`` (before any delay); ``p_a`` holds
+        one attacker position per row, each with its own draw."""
         key = jax.random.fold_in(jax.random.PRNGKey(self.seed), k)
-        n = jax.random.normal(key, (5, 3), dtype=jnp.float64)
+        n = jax.random.normal(key, (4 + p_a.shape[0], 3), dtype=jnp.float64)
         measured = PlantState(
             p=plant.p + self.sigma_p * n[0],
             v=plant.v + self.sigma_v * n[1],
             Theta=plant.Theta + self.sigma_Theta * n[2],
             omega=plant.omega + self.sigma_omega * n[3],
         )
-        return measured, p_a + self.sigma_p_a * n[4]
+        return measured, p_a + self.sigma_p_a * n[4:]
 
 
 class DelayLine(eqx.Module):
     """A ring buffer of the last ``delay_samples + 1`` measurements."""
 
     plant: PlantState  # leaves with a leading axis of length delay_samples + 1
-    p_a: Float[Array, "d 3"]
+    p_a: Float[Array, "d N 3"]
 
     @staticmethod
-    def filled(n: int, plant: PlantState, p_a: Vec3) -> DelayLine:
+    def filled(n: int, plant: PlantState, p_a: Float[Array, "N 3"]) -> DelayLine:
         stack = lambda x: jnp.broadcast_to(x, (n,) + x.shape)  # noqa: E731
         return DelayLine(plant=jax.tree_util.tree_map(stack, plant), p_a=stack(p_a))
 
-    def push_and_read(self, k: Int[Array, ""], plant: PlantState, p_a: Vec3) -> tuple[DelayLine, PlantState, Vec3]:
+    def push_and_read(
+        self, k: Int[Array, ""], plant: PlantState, p_a: Float[Array, "N 3"]
+    ) -> tuple[DelayLine, PlantState, Float[Array, "N 3"]]:
         """Store sample k's measurement; return the buffer and sample ``k - (n - 1)``'s."""
         n = self.p_a.shape[0]
         slot = k % n

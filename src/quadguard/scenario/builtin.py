@@ -148,7 +148,7 @@ def paper(duration: float = 20.0, solver: SolverSettings | None = None) -> Scena
             F_max=paper_actuator_limits()[0],
             tau_max=paper_actuator_limits()[1],
         ),
-        attacker=Attacker(law=PaperAttackerLaw(), p_a0=[1.0, -1.0, 10.0]),
+        attackers=(Attacker(law=PaperAttackerLaw(), p_a0=[1.0, -1.0, 10.0]),),
         design=paper_design(),
         initial=InitialConditions(
             p0=[0.0, 0.0, 0.0],

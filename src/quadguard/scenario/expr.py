@@ -22,7 +22,8 @@ The language:
 * calls of the whitelisted functions in :data:`FUNCTIONS` (``sin``, ``exp``,
   ``min``, ...) with positional arguments.
 
-Everything else - attribute access, subscripts, other calls, keyword arguments,
+Everything else - attribute access, subscripts (but an attacker's distance ``d_a[i]``
+where a field names one per attacker), other calls, keyword arguments,
 lambdas, comprehensions, comparisons, strings - is rejected with an
 :class:`ExpressionError` naming the position and what is allowed there.
 
@@ -227,7 +228,21 @@ class _Checker:
             return self.binop(node)
         if isinstance(node, ast.Call):
             return self.call(node)
+        if isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name) and f"{node.value.id}[1]" in self.variables:
+            return self.indexed(node)
         self.reject(node)
+
+    def indexed(self, node: ast.Subscript):
+        """``d_a[i]``: one of an indexed family of variables (1-based)."""
+        base = node.value.id
+        family = [v for v in self.variables if v.startswith(base + "[")]
+        k = node.slice
+        if not (isinstance(k, ast.Constant) and isinstance(k.value, int) and not isinstance(k.value, bool)):
+            self.fail(node, f"the index of {base}[...] must be a whole number", f"{family[0]} ... {family[-1]}")
+        name = f"{base}[{k.value}]"
+        if name not in self.variables:
+            self.fail(node, f"{name} does not exist", f"{family[0]} ... {family[-1]} (one per attacker, from 1)")
+        return ("var", self.variables.index(name))
 
     def reject(self, node: ast.AST):
         kinds = {
@@ -563,18 +578,47 @@ def compile_vector(
     )
 
 
-#: variables of an attacker law: the components of Z_a = p - p_a, and d_a = |Z_a|
-ATTACKER_VARIABLES = ("Z_x", "Z_y", "Z_z", "d_a")
+#: variables of an attacker law: the components of Z_a = p - p_a, and d_a = |Z_a|;
+#: then what it sees of the other attackers (zero when there are none):
+#: C = (C_x, C_y, C_z), from this attacker to the others' centroid, d_c = |C|, and
+#: R = (R_x, R_y, R_z) = sum_j (p_a,i - p_a,j) / |p_a,i - p_a,j|^3, the separation push
+ATTACKER_VARIABLES = ("Z_x", "Z_y", "Z_z", "d_a", "C_x", "C_y", "C_z", "d_c", "R_x", "R_y", "R_z")
+#: the variables through which a law sees the other attackers
+OTHERS_VARIABLES = frozenset(ATTACKER_VARIABLES[4:])
+
+
+def reads_variables(tree, indices: frozenset) -> bool:
+    """Whether the syntax tree reads one of the variables numbered ``indices``."""
+    if isinstance(tree, tuple) and tree and tree[0] == "var":
+        return tree[1] in indices
+    return isinstance(tree, (tuple, list)) and any(reads_variables(c, indices) for c in tree if isinstance(c, (tuple, list)))
 
 
 class ExpressionAttackerLaw(eqx.Module):
-    """An attacker law ``v_a(Z_a)`` from three expressions of ``Z_x, Z_y, Z_z, d_a``."""
+    """An attacker law ``v_a(Z_a)`` from three expressions of :data:`ATTACKER_VARIABLES`.
+
+    A law that uses ``C_*``, ``d_c`` or ``R_*`` sees the other attackers
+    (``sees_others``) and is called ``law(Z_a, Z_o)``, ``Z_o`` the others' positions
+    relative to this one, one row each."""
 
     v_a: VectorExpression
 
-    def __call__(self, Z_a: Float[Array, "3"]) -> Float[Array, "3"]:
+    @property
+    def sees_others(self) -> bool:
+        idx = frozenset(ATTACKER_VARIABLES.index(v) for v in OTHERS_VARIABLES)
+        return any(reads_variables(c.tree, idx) for c in self.v_a.components)
+
+    def __call__(self, Z_a: Float[Array, "3"], Z_o: Float[Array, "M 3"] | None = None) -> Float[Array, "3"]:
         d_a = jnp.linalg.norm(Z_a)
-        return self.v_a(Z_a[0], Z_a[1], Z_a[2], d_a)
+        if Z_o is None or Z_o.shape[0] == 0:
+            C, R = jnp.zeros(3), jnp.zeros(3)
+        else:
+            C = jnp.mean(Z_o, axis=0)
+            r = jnp.linalg.norm(Z_o, axis=-1)
+            R = -jnp.sum(Z_o / (r**3)[:, None], axis=0)
+        d_c = jnp.sqrt(C @ C + 1e-300)
+        args = (Z_a[0], Z_a[1], Z_a[2], d_a, C[0], C[1], C[2], d_c, R[0], R[1], R[2])
+        return self.v_a(*args[: len(self.v_a.components[0].variables)])  # a law of Z_x .. d_a only takes 4
 
 
 def with_params(tree: Any, values: Mapping[str, Any]) -> Any:

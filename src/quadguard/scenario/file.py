@@ -42,6 +42,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -60,6 +61,7 @@ from quadguard.scenario.expr import (
     ExpressionAttackerLaw,
     ExpressionError,
     VectorExpression,
+    reads_variables,
     compile_expression,
     compile_vector,
     expression_params,
@@ -67,6 +69,7 @@ from quadguard.scenario.expr import (
 from quadguard.scenario.rbf import RBFNetwork
 from quadguard.scenario.spec import (
     Attacker,
+    attacker_velocities,
     AttitudeGains,
     ControlSettings,
     Cylinder,
@@ -95,6 +98,8 @@ MAX_RBF_NODES = 512
 #: most named parameters, obstacles
 MAX_PARAMS = 256
 MAX_OBSTACLES = 64
+#: most attackers in one scenario
+MAX_ATTACKERS = 16
 #: |sin| of the angle between E_a and E_d below which Assumption 2.1 fails outright
 AVOIDABILITY_FAIL = 1e-6
 
@@ -169,10 +174,11 @@ class MissionTable(_Table):
 
     p_d: _expr3(("s", "d_a"))
     v_d: _expr(("s", "d_a"))
-    Omega_a: _expr(("s",))
+    Omega_a: _expr(("s",)) | None = None  # every attacker's, unless each [[attackers]] gives its own
     Omega_H: _expr(("s", "d_a"))
     psi_d: _expr(("t",)) = "0"
     eps: Positive
+    sharpness: Positive = 10.0  # k of the nearest-threat distance (several attackers), 1/m
 
 
 class RotorsTable(_Table):
@@ -240,10 +246,12 @@ class PlantTable(_Table):
 
 
 class AttackerTable(_Table):
-    """``[attacker]``: the attacker law ``p_a' = v_a(Z_a)`` and start."""
+    """``[attacker]``, or one entry of ``[[attackers]]``: an attacker law
+    ``p_a' = v_a(Z_a)``, its start and (optionally) its own safety bound."""
 
     v_a: _expr3(ATTACKER_VARIABLES)
     p_a0: Vec3
+    Omega_a: _expr(("s",)) | None = None  # d_a,i > Omega_a,i(s); default: [mission] Omega_a
 
 
 class PositionGainsTable(_Table):
@@ -445,7 +453,8 @@ class ScenarioTable(_Table):
     params: Annotated[dict[str, Finite], Field(max_length=MAX_PARAMS, description="a table of name = finite number")] = {}
     mission: MissionTable
     plant: PlantTable
-    attacker: AttackerTable
+    attacker: AttackerTable | None = None
+    attackers: Annotated[list[AttackerTable], Field(max_length=MAX_ATTACKERS)] = []
     design: DesignTable
     initial: InitialTable
     solver: SolverTable = SolverTable()
@@ -474,6 +483,25 @@ class ScenarioTable(_Table):
         if sweep is None:
             return None
         return _flatten_sweep(sweep, "")
+
+    @model_validator(mode="after")
+    def _attackers(self):
+        if (self.attacker is None) == (not self.attackers):
+            _fail(
+                "the scenario has " + ("both [attacker] and [[attackers]]" if self.attacker is not None else "no attacker"),
+                "one [attacker] table, or an [[attackers]] list of them",
+            )
+        missing = [i + 1 for i, a in enumerate(self.attacker_tables) if a.Omega_a is None]
+        if self.mission.Omega_a is None and missing:
+            _fail(
+                f"no safety bound for attacker(s) {', '.join(map(str, missing))}: [mission] has no Omega_a",
+                "Omega_a in [mission] (for every attacker), or in each attacker's table",
+            )
+        return self
+
+    @property
+    def attacker_tables(self) -> list[AttackerTable]:
+        return [self.attacker] if self.attacker is not None else list(self.attackers)
 
     @model_validator(mode="after")
     def _horizon(self):
@@ -662,42 +690,84 @@ def _single_line(text: str) -> str:
 # --- building a Scenario ----------------------------------------------------------
 
 
+def _distance_variables(n: int) -> tuple[str, ...]:
+    """The variables of p_d, v_d and Omega_H with ``n`` attackers: ``s``, the nearest-threat
+    distance ``d_a``, and (for several) each attacker's, ``d_a[1] ... d_a[n]``."""
+    return ("s", "d_a") + (tuple(f"d_a[{i + 1}]" for i in range(n)) if n > 1 else ())
+
+
+class EachDistance(eqx.Module):
+    """A mission expression of ``s, d_a, d_a[1], ..., d_a[N]`` called as ``f(s, d_a, d)``
+    (``Mission.each_distance``), ``d`` the vector of the attackers' distances."""
+
+    f: Any
+
+    def __call__(self, s, d_a, d):
+        return self.f(s, d_a, *(d[i] for i in range(d.shape[0])))
+
+
 def _compile_fields(table: ScenarioTable, source: str) -> dict[str, Any]:
     params = dict(table.params)
-    mi, pl, at = table.mission, table.plant, table.attacker
+    mi, pl = table.mission, table.plant
+    attackers = table.attacker_tables
+    n = len(attackers)
+    distance_vars = _distance_variables(n)
+    variables = {**FIELD_VARIABLES, "mission.p_d": distance_vars, "mission.v_d": distance_vars, "mission.Omega_H": distance_vars}
 
-    def vec(texts, key):
+    def vec(texts, key, field=None):
         try:
-            return compile_vector(texts, FIELD_VARIABLES[key], params, field=key)
+            return compile_vector(texts, variables[key], params, field=field or key)
         except ExpressionError as exc:
             raise exc.located(source=source) from None
 
-    def one(text, key):
+    def one(text, key, field=None):
         try:
-            return compile_expression(text, FIELD_VARIABLES[key], params, field=key)
+            return compile_expression(text, variables[key], params, field=field or key)
         except ExpressionError as exc:
             raise exc.located(source=source) from None
 
+    def name(i, key):
+        return f"attacker.{key}" if table.attacker is not None else f"attackers[{i}].{key}"
+
+    mission = {"p_d": vec(mi.p_d, "mission.p_d"), "v_d": one(mi.v_d, "mission.v_d"), "Omega_H": one(mi.Omega_H, "mission.Omega_H")}
+    each = n > 1 and any(
+        reads_variables(c.tree, frozenset(range(2, len(distance_vars))))
+        for f in mission.values()
+        for c in (f.components if isinstance(f, VectorExpression) else (f,))
+    )
+    if each:  # called f(s, d_a, d): the nearest-threat distance, and every attacker's
+        mission = {k: EachDistance(f) for k, f in mission.items()}
+    elif n > 1:  # no single attacker's distance named: f(s, d_a) of the nearest threat, as with one
+        variables.update({k: ("s", "d_a") for k in ("mission.p_d", "mission.v_d", "mission.Omega_H")})
+        mission = {"p_d": vec(mi.p_d, "mission.p_d"), "v_d": one(mi.v_d, "mission.v_d"), "Omega_H": one(mi.Omega_H, "mission.Omega_H")}
+    shared = None if mi.Omega_a is None else one(mi.Omega_a, "mission.Omega_a")
+    bounds = tuple(shared if a.Omega_a is None else one(a.Omega_a, "mission.Omega_a", name(i, "Omega_a")) for i, a in enumerate(attackers))
     return {
-        "p_d": vec(mi.p_d, "mission.p_d"),
-        "v_d": one(mi.v_d, "mission.v_d"),
-        "Omega_a": one(mi.Omega_a, "mission.Omega_a"),
-        "Omega_H": one(mi.Omega_H, "mission.Omega_H"),
+        **mission,
+        "each_distance": each,
+        "Omega_a": bounds[0] if n == 1 else (shared if all(a.Omega_a is None for a in attackers) else bounds),
         "psi_d": one(mi.psi_d, "mission.psi_d"),
         "N1": vec(pl.N1, "plant.N1"),
         "N2": vec(pl.N2, "plant.N2"),
-        "v_a": ExpressionAttackerLaw(vec(at.v_a, "attacker.v_a")),
+        "v_a": tuple(ExpressionAttackerLaw(vec(a.v_a, "attacker.v_a", name(i, "v_a"))) for i, a in enumerate(attackers)),
     }
 
 
 def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -> Scenario:
-    mi, pl, at, de, ic, so = table.mission, table.plant, table.attacker, table.design, table.initial, table.solver
+    mi, pl, de, ic, so = table.mission, table.plant, table.design, table.initial, table.solver
     arr = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64))  # noqa: E731
     return Scenario(
         name=table.name or default_name,
         description=table.description,
         mission=Mission(
-            p_d=fns["p_d"], v_d=fns["v_d"], Omega_a=fns["Omega_a"], Omega_H=fns["Omega_H"], psi_d=fns["psi_d"], eps=mi.eps
+            p_d=fns["p_d"],
+            v_d=fns["v_d"],
+            Omega_a=fns["Omega_a"],
+            Omega_H=fns["Omega_H"],
+            psi_d=fns["psi_d"],
+            eps=mi.eps,
+            sharpness=mi.sharpness,
+            each_distance=fns["each_distance"],
         ),
         plant=Plant(
             m=pl.m,
@@ -709,7 +779,7 @@ def _to_scenario(table: ScenarioTable, fns: dict[str, Any], default_name: str) -
             tau_max=float("inf") if pl.tau_max is None else arr(pl.tau_max),
             rotors=None if pl.rotors is None else Rotors(**pl.rotors.model_dump()),
         ),
-        attacker=Attacker(law=fns["v_a"], p_a0=arr(at.p_a0)),
+        attackers=tuple(Attacker(law=law, p_a0=arr(a.p_a0)) for law, a in zip(fns["v_a"], table.attacker_tables)),
         design=Design(
             position=PositionGains(**de.position.model_dump()),
             attitude=AttitudeGains(**de.attitude.model_dump()),
@@ -749,20 +819,24 @@ def _check_finite_at_start(sc: Scenario, source: str) -> None:
     """Every function finite, and the mission functions' derivatives finite, at t = 0."""
     ic, mi = sc.initial, sc.mission
     s0 = jnp.asarray(ic.s0, dtype=jnp.float64)
-    Z_a = ic.p0 - sc.attacker.p_a0
-    d_a = jnp.linalg.norm(Z_a)
+    p_a0 = sc.p_a0
+    Z_a = ic.p0 - p_a0
+    d = jnp.linalg.norm(Z_a, axis=-1)
     t0 = jnp.asarray(0.0)
-    at = f"at t = 0 (s = {float(s0):.4g}, d_a = {float(d_a):.4g})"
+    n = sc.n_attackers
+    at = f"at t = 0 (s = {float(s0):.4g}, d_a = {', '.join(f'{float(x):.4g}' for x in d)})"
+    label = (lambda i: "attacker") if n == 1 else (lambda i: f"attackers[{i}]")
     checks = [
-        ("mission.p_d", mi.p_d, (s0, d_a), True),
-        ("mission.v_d", mi.v_d, (s0, d_a), True),
-        ("mission.Omega_a", mi.Omega_a, (s0,), True),
-        ("mission.Omega_H", mi.Omega_H, (s0, d_a), True),
+        ("mission.p_d", lambda s, d_: mi.path(s, d_), (s0, d), True),
+        ("mission.v_d", lambda s, d_: mi.speed(s, d_), (s0, d), True),
+        ("mission.Omega_a", lambda s: mi.bounds_a(s, n), (s0,), True),
+        ("mission.Omega_H", lambda s, d_: mi.bound_H(s, d_), (s0, d), True),
         ("mission.psi_d", mi.psi_d, (t0,), True),
         ("plant.N1", sc.plant.N1, (t0,), False),
         ("plant.N2", sc.plant.N2, (t0,), False),
-        ("attacker.v_a", sc.attacker.law, (Z_a,), False),
     ]
+    velocities = attacker_velocities(sc.attackers, ic.p0, p_a0)
+    checks += [(f"{label(i)}.v_a", lambda i=i: velocities[i], (), False) for i in range(n)]
     allowed = "expressions that are finite, with finite derivatives, along the run"
     for field, fn, args, differentiate in checks:
         value = np.asarray(fn(*args))
@@ -776,11 +850,13 @@ def _check_finite_at_start(sc: Scenario, source: str) -> None:
 
 def _feasibility_problems(feas: Feasibility) -> list[str]:
     problems = list(feas.problems)
-    if feas.avoidability_sine < AVOIDABILITY_FAIL and not problems:
-        problems.append(
-            "Assumption 2.1 fails at t = 0: the directions to the attacker and to p_d are collinear "
-            f"(|sin angle| = {feas.avoidability_sine:.3g}); move p0, p_a0 or the path start"
-        )
+    for i, sine in enumerate(feas.sine_i):
+        if sine < AVOIDABILITY_FAIL and not problems:
+            who = "" if len(feas.sine_i) == 1 else f" for attacker {i + 1}"
+            problems.append(
+                f"Assumption 2.1 fails at t = 0{who}: the directions to the attacker and to p_d are collinear "
+                f"(|sin angle| = {sine:.3g}); move p0, p_a0 or the path start"
+            )
     return problems
 
 
@@ -984,6 +1060,8 @@ def _builtin_sources() -> dict[Any, tuple[str, ...]]:
 
 def _sources(fn, what: str, n: int) -> tuple[str, ...]:
     """The expression text of a scenario function, one string per component."""
+    if isinstance(fn, EachDistance):
+        return _sources(fn.f, what, n)
     if isinstance(fn, Expression):
         out: tuple[str, ...] = (fn.source,)
     elif isinstance(fn, VectorExpression):
@@ -1030,6 +1108,31 @@ def _sources(fn, what: str, n: int) -> tuple[str, ...]:
     return out
 
 
+def _attacker_lines(sc: Scenario) -> list[str]:
+    """``[attacker]`` for one attacker, else one ``[[attackers]]`` entry each."""
+    what = "p_a' = v_a(Z_a), Z_a = p - p_a = (Z_x, Z_y, Z_z), d_a = |Z_a|; unknown to the controller"
+    if sc.n_attackers == 1:
+        at = sc.attackers[0]
+        return [
+            f"[attacker]  # {what}",
+            f"v_a = {_toml_strs(_sources(at.law, 'attacker.v_a', 3))}",
+            f"p_a0 = {_toml_vec(at.p_a0, 'attacker.p_a0', (3,))}  # m",
+            "",
+        ]
+    L = []
+    own = sc.mission.Omega_a if isinstance(sc.mission.Omega_a, tuple) else None
+    for i, at in enumerate(sc.attackers):
+        L += [
+            f"[[attackers]]  # attacker {i + 1}: {what}",
+            f"v_a = {_toml_strs(_sources(at.law, f'attackers[{i}].v_a', 3))}",
+            f"p_a0 = {_toml_vec(at.p_a0, f'attackers[{i}].p_a0', (3,))}  # m",
+        ]
+        if own is not None:
+            L.append(f"Omega_a = {_toml_str(_sources(own[i], f'attackers[{i}].Omega_a', 1)[0])}  # its safety bound: d_a,i > Omega_a,i(s)")
+        L.append("")
+    return L
+
+
 def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) -> str:
     """The scenario as scenario-file text (TOML); :func:`load_scenario` reads it back
     to the same scenario. Floats are written with ``repr`` (exact). ``sweep`` (PATH ->
@@ -1041,8 +1144,9 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
             Python function), or the scenario is batched.
     """
     sc = scenario
-    mi, pl, at, de, ic, so = sc.mission, sc.plant, sc.attacker, sc.design, sc.initial, sc.solver
+    mi, pl, de, ic, so = sc.mission, sc.plant, sc.design, sc.initial, sc.solver
     f = _toml_float
+    own_bounds = isinstance(mi.Omega_a, tuple)
     L: list[str] = [
         "# quadguard scenario file; format: docs/scenario-files.md",
         "# Functions are expressions (quadguard.scenario.expr); frame: z points down.",
@@ -1060,10 +1164,11 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         "[mission]  # known to the controller",
         f"p_d = {_toml_strs(_sources(mi.p_d, 'mission.p_d', 3))}  # desired path p_d(s, d_a), m",
         f"v_d = {_toml_str(_sources(mi.v_d, 'mission.v_d', 1)[0])}  # desired path speed v_d(s, d_a)",
-        f"Omega_a = {_toml_str(_sources(mi.Omega_a, 'mission.Omega_a', 1)[0])}  # safety bound: d_a > Omega_a(s)",
+        *([] if own_bounds else [f"Omega_a = {_toml_str(_sources(mi.Omega_a, 'mission.Omega_a', 1)[0])}  # safety bound: d_a > Omega_a(s)"]),
         f"Omega_H = {_toml_str(_sources(mi.Omega_H, 'mission.Omega_H', 1)[0])}  # performance bound: d_e < Omega_H(s, d_a)",
         f"psi_d = {_toml_str(_sources(mi.psi_d, 'mission.psi_d', 1)[0])}  # desired yaw psi_d(t), rad",
         f"eps = {f(mi.eps, 'mission.eps')}  # lower bound: d_e > eps, m",
+        *([] if sc.n_attackers == 1 else [f"sharpness = {f(mi.sharpness, 'mission.sharpness')}  # nearest-threat distance, 1/m"]),
         "",
         "[plant]  # the true vehicle; J, N1, N2 unknown to the controller",
         f"m = {f(pl.m, 'plant.m')}  # kg",
@@ -1074,10 +1179,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         *_limit_lines(pl),
         *_rotor_lines(pl),
         "",
-        "[attacker]  # p_a' = v_a(Z_a), Z_a = p - p_a = (Z_x, Z_y, Z_z), d_a = |Z_a|; unknown to the controller",
-        f"v_a = {_toml_strs(_sources(at.law, 'attacker.v_a', 3))}",
-        f"p_a0 = {_toml_vec(at.p_a0, 'attacker.p_a0', (3,))}  # m",
-        "",
+        *_attacker_lines(sc),
         "[design]",
         f"eps_r = {f(de.eps_r, 'design.eps_r')}  # epsilon of Lemma 2.1 in the robust terms",
         "",

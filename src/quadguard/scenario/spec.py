@@ -28,6 +28,7 @@ from collections.abc import Callable
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -51,18 +52,70 @@ class Mission(eqx.Module):
     Attributes:
         p_d: desired path ``p_d(s, d_a) -> R^3`` (Section II-B).
         v_d: desired path speed ``v_d(s, d_a) -> R``.
-        Omega_a: safety bound, ``d_a > Omega_a(s)`` (eq 8).
+        Omega_a: safety bound, ``d_a > Omega_a(s)`` (eq 8); with several attackers,
+            one function for all of them or a tuple of one per attacker
+            (``d_a,i > Omega_a,i(s)``).
         Omega_H: performance bound, ``eps < d_e < Omega_H(s, d_a)`` (eq 11).
         psi_d: desired yaw ``psi_d(t)`` (Assumption 2.2).
         eps: the lower bound ``varepsilon`` of eq (11), m.
+        sharpness: ``k`` of the nearest-threat distance with several attackers, 1/m
+            (:func:`nearest_distance`).
+        each_distance: ``p_d``, ``v_d`` and ``Omega_H`` are called ``f(s, d_a, d)``
+            with ``d = (d_a,1, ..., d_a,N)`` as well as the nearest-threat distance
+            ``d_a`` (a scenario file whose expressions name ``d_a[i]``); else (the
+            default) ``f(s, d_a)``, as in the paper.
+
+    With one attacker the functions receive ``d_a`` itself, exactly.
     """
 
     p_d: Callable[[Scalar, Scalar], Vec3]
     v_d: Callable[[Scalar, Scalar], Scalar]
-    Omega_a: Callable[[Scalar], Scalar]
+    Omega_a: Callable[[Scalar], Scalar] | tuple[Callable[[Scalar], Scalar], ...]
     Omega_H: Callable[[Scalar, Scalar], Scalar]
     psi_d: Callable[[Scalar], Scalar]
     eps: Scalar = eqx.field(converter=f64)
+    sharpness: Scalar = eqx.field(converter=f64, default=10.0)
+    each_distance: bool = eqx.field(static=True, default=False)
+
+    def threat(self, d_a: Float[Array, " N"]) -> Scalar:
+        """The nearest-threat distance for the attacker distances ``d_a`` (shape
+        ``(N,)``): ``d_a[0]`` itself for one attacker, else :func:`nearest_distance`."""
+        return d_a[0] if d_a.shape[0] == 1 else nearest_distance(d_a, self.sharpness)
+
+    def _args(self, d_a: Float[Array, " N"]) -> tuple:
+        # what p_d, v_d and Omega_H receive after s: the nearest-threat distance, and
+        # with each_distance every attacker's distance too
+        return (self.threat(d_a), d_a) if self.each_distance else (self.threat(d_a),)
+
+    def path(self, s: Scalar, d_a: Float[Array, " N"]) -> Vec3:
+        """``p_d(s, d_a)`` for the attacker distances ``d_a`` (shape ``(N,)``)."""
+        return self.p_d(s, *self._args(d_a))
+
+    def speed(self, s: Scalar, d_a: Float[Array, " N"]) -> Scalar:
+        """``v_d(s, d_a)`` for the attacker distances ``d_a`` (shape ``(N,)``)."""
+        return self.v_d(s, *self._args(d_a))
+
+    def bound_H(self, s: Scalar, d_a: Float[Array, " N"]) -> Scalar:
+        """``Omega_H(s, d_a)`` for the attacker distances ``d_a`` (shape ``(N,)``)."""
+        return self.Omega_H(s, *self._args(d_a))
+
+    def bounds_a(self, s: Scalar, n: int) -> Float[Array, " N"]:
+        """``(Omega_a,1(s), ..., Omega_a,N(s))`` for ``n`` attackers."""
+        if isinstance(self.Omega_a, tuple):
+            if len(self.Omega_a) != n:
+                raise ValueError(f"mission.Omega_a has {len(self.Omega_a)} functions for {n} attackers; give one, or one per attacker")
+            return jnp.stack([jnp.asarray(f(s), dtype=jnp.float64) for f in self.Omega_a])
+        return jnp.broadcast_to(jnp.asarray(self.Omega_a(s), dtype=jnp.float64), (n,))
+
+
+def nearest_distance(d_a: Float[Array, " N"], sharpness: Scalar) -> Scalar:
+    """The smooth nearest-threat distance ``-log(sum_i exp(-k d_a,i)) / k``.
+
+    A lower bound of ``min_i d_a,i``, within ``log(N) / k`` of it (``k = 10 / m``:
+    7 cm for two attackers, 11 cm for three), smooth everywhere, so that ``p_d``,
+    ``v_d`` and ``Omega_H`` react to the nearest threat with exact derivatives. It is
+    conservative: the path reacts as if the nearest attacker were slightly nearer."""
+    return -jax.nn.logsumexp(-sharpness * d_a) / sharpness
 
 
 def _vec3(x):
@@ -103,19 +156,36 @@ class Plant(eqx.Module):
 
 
 class Attacker(eqx.Module):
-    """The attacker: ``p_a' = speed_scale * law(Z_a)``, ``Z_a = p - p_a``, from ``p_a0``.
+    """An attacker: ``p_a' = speed_scale * law(Z_a)``, ``Z_a = p - p_a``, from ``p_a0``.
 
     ``speed_scale`` (1 by default) scales the law's velocity, so that a sweep can vary
     the speed of any law with one draw (``--vary 'attacker.speed_scale=uniform(0.7, 1.3)'``).
+
+    A law whose ``sees_others`` attribute is true is called ``law(Z_a, Z_o)`` with
+    ``Z_o`` the positions of the other attackers relative to this one
+    (``p_a,j - p_a,i``, shape ``(N - 1, 3)``): flocking and pincer laws.
     """
 
-    law: Callable[[Vec3], Vec3]
+    law: Callable[..., Vec3]
     p_a0: Vec3 = eqx.field(converter=f64)
     speed_scale: Scalar = eqx.field(converter=f64, default=1.0)
 
-    def velocity(self, Z_a: Vec3) -> Vec3:
-        """``p_a'`` at the relative position ``Z_a = p - p_a``."""
+    def velocity(self, Z_a: Vec3, Z_o: Float[Array, "M 3"] | None = None) -> Vec3:
+        """``p_a'`` at the relative position ``Z_a = p - p_a`` (and, for a law that sees
+        the other attackers, their relative positions ``Z_o``)."""
+        if getattr(self.law, "sees_others", False):
+            return self.speed_scale * self.law(Z_a, jnp.zeros((0, 3)) if Z_o is None else Z_o)
         return self.speed_scale * self.law(Z_a)
+
+
+def attacker_velocities(attackers: tuple[Attacker, ...], p: Vec3, p_a: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
+    """``p_a,i'`` of every attacker, for the vehicle at ``p`` and the attackers at ``p_a``."""
+    n = len(attackers)
+    out = []
+    for i, attacker in enumerate(attackers):
+        others = jnp.stack([p_a[j] - p_a[i] for j in range(n) if j != i]) if n > 1 else jnp.zeros((0, 3))
+        out.append(attacker.velocity(p - p_a[i], others))
+    return jnp.stack(out)
 
 
 class PositionGains(eqx.Module):
@@ -302,7 +372,7 @@ class Scenario(eqx.Module):
     name: str = eqx.field(static=True)
     mission: Mission
     plant: Plant
-    attacker: Attacker
+    attackers: tuple[Attacker, ...]
     design: Design
     initial: InitialConditions
     duration: float = eqx.field(static=True)
@@ -312,6 +382,31 @@ class Scenario(eqx.Module):
     sensing: Sensing | None = None  # measurement noise and delay (sampled-data control only)
     wind: Wind | None = None  # steady wind + Dryden turbulence through drag (sampled-data control only)
     description: str = eqx.field(static=True, default="")
+
+    def __check_init__(self):
+        if not (isinstance(self.attackers, tuple) and self.attackers and all(isinstance(a, Attacker) for a in self.attackers)):
+            raise ScenarioError(f"scenario '{self.name}': attackers must be a non-empty tuple of Attacker; got {type(self.attackers).__name__}")
+        if isinstance(self.mission.Omega_a, tuple) and len(self.mission.Omega_a) != len(self.attackers):
+            raise ScenarioError(
+                f"scenario '{self.name}': mission.Omega_a has {len(self.mission.Omega_a)} functions for "
+                f"{len(self.attackers)} attackers; give one for all, or one per attacker"
+            )
+
+    @property
+    def n_attackers(self) -> int:
+        return len(self.attackers)
+
+    @property
+    def attacker(self) -> Attacker:
+        """The attacker of a one-attacker scenario (``attackers[0]``)."""
+        if len(self.attackers) != 1:
+            raise ScenarioError(f"scenario '{self.name}' has {len(self.attackers)} attackers; name one, attackers[i]")
+        return self.attackers[0]
+
+    @property
+    def p_a0(self) -> Float[Array, "N 3"]:
+        """Every attacker's start, shape ``(N, 3)``."""
+        return jnp.stack([a.p_a0 for a in self.attackers])
 
     @property
     def knowledge(self) -> Knowledge:
@@ -327,23 +422,47 @@ class Scenario(eqx.Module):
 
 
 class Feasibility(eqx.Module):
-    """The t = 0 figures of a scenario's constraints."""
+    """The t = 0 figures of a scenario's constraints, per attacker where they differ.
 
-    d_a: float
-    Omega_a: float
+    ``d_a``, ``Omega_a`` and ``avoidability_sine`` are those of the attacker with the
+    least safety margin (of the one attacker, in the paper's case); ``d_a_i``,
+    ``Omega_a_i`` and ``sine_i`` hold every attacker's."""
+
+    d_a_i: tuple[float, ...]
+    Omega_a_i: tuple[float, ...]
     d_e: float
     eps: float
     Omega_H: float
-    avoidability_sine: float  # |sin| of the angle between E_a/d_a and E_d/d_e
+    sine_i: tuple[float, ...]  # |sin| of the angle between E_a,i/d_a,i and E_d/d_e
+
+    @property
+    def nearest(self) -> int:
+        return min(range(len(self.d_a_i)), key=lambda i: self.d_a_i[i] - self.Omega_a_i[i])
+
+    @property
+    def d_a(self) -> float:
+        return self.d_a_i[self.nearest]
+
+    @property
+    def Omega_a(self) -> float:
+        return self.Omega_a_i[self.nearest]
+
+    @property
+    def avoidability_sine(self) -> float:
+        return min(self.sine_i)
+
+    def _who(self, i: int) -> str:
+        return "" if len(self.d_a_i) == 1 else f" for attacker {i + 1}"
 
     @property
     def problems(self) -> list[str]:
         out = []
-        if not self.d_a > self.Omega_a:
-            out.append(
-                f"safety constraint violated at t = 0: d_a = {self.d_a:.4g} m must exceed "
-                f"Omega_a(s0) = {self.Omega_a:.4g} m; move the attacker start p_a0 or lower Omega_a"
-            )
+        for i, (d_a, Omega_a) in enumerate(zip(self.d_a_i, self.Omega_a_i)):
+            if not d_a > Omega_a:
+                out.append(
+                    f"safety constraint violated at t = 0{self._who(i)}: d_a = {d_a:.4g} m must exceed "
+                    f"Omega_a(s0) = {Omega_a:.4g} m; move the attacker start p_a0 or lower Omega_a"
+                )
         if not self.d_e > self.eps:
             out.append(
                 f"performance constraint violated at t = 0: d_e = {self.d_e:.4g} m must exceed "
@@ -364,30 +483,30 @@ class Feasibility(eqx.Module):
 
     @property
     def warnings(self) -> list[str]:
-        if self.avoidability_sine < 0.05:
-            return [
-                "Assumption 2.1 nearly fails at t = 0: the directions to the attacker and to "
-                f"p_d are almost collinear (|sin angle| = {self.avoidability_sine:.3g})"
-            ]
-        return []
+        return [
+            f"Assumption 2.1 nearly fails at t = 0{self._who(i)}: the directions to the attacker and to "
+            f"p_d are almost collinear (|sin angle| = {sine:.3g})"
+            for i, sine in enumerate(self.sine_i)
+            if sine < 0.05
+        ]
 
 
 def feasibility(scenario: Scenario) -> Feasibility:
-    """Evaluate the constraints of ``scenario`` at t = 0."""
+    """Evaluate the constraints of ``scenario`` at t = 0, for every attacker."""
     ic, mission = scenario.initial, scenario.mission
-    p, p_a, s = ic.p0, scenario.attacker.p_a0, ic.s0
+    p, p_a, s = ic.p0, scenario.p_a0, ic.s0
     E_a = p - p_a
-    d_a = jnp.linalg.norm(E_a)
-    E_d = p - mission.p_d(s, d_a)
+    d_a = jnp.linalg.norm(E_a, axis=-1)
+    E_d = p - mission.path(s, d_a)
     d_e = jnp.linalg.norm(E_d)
-    cross = jnp.linalg.norm(jnp.cross(E_a / d_a, E_d / jnp.maximum(d_e, 1e-300)))
+    sines = jnp.linalg.norm(jnp.cross(E_a / d_a[:, None], E_d / jnp.maximum(d_e, 1e-300)), axis=-1)
     return Feasibility(
-        d_a=float(d_a),
-        Omega_a=float(mission.Omega_a(s)),
+        d_a_i=tuple(float(x) for x in d_a),
+        Omega_a_i=tuple(float(x) for x in mission.bounds_a(s, scenario.n_attackers)),
         d_e=float(d_e),
         eps=float(mission.eps),
-        Omega_H=float(mission.Omega_H(s, d_a)),
-        avoidability_sine=float(cross),
+        Omega_H=float(mission.bound_H(s, d_a)),
+        sine_i=tuple(float(x) for x in sines),
     )
 
 
@@ -404,8 +523,8 @@ def initial_path_speed(scenario: Scenario) -> Scalar:
     ic = scenario.initial
     if ic.sdot0 is not None:
         return f64(ic.sdot0)
-    d_a0 = jnp.linalg.norm(ic.p0 - scenario.attacker.p_a0)
-    return f64(scenario.mission.v_d(ic.s0, d_a0))
+    d_a0 = jnp.linalg.norm(ic.p0 - scenario.p_a0, axis=-1)
+    return f64(scenario.mission.speed(ic.s0, d_a0))
 
 
 def replace(scenario: Scenario, where: Callable, value) -> Scenario:
@@ -415,6 +534,8 @@ def replace(scenario: Scenario, where: Callable, value) -> Scenario:
 
 __all__ = [
     "Attacker",
+    "attacker_velocities",
+    "nearest_distance",
     "AttitudeGains",
     "ControlSettings",
     "Cylinder",

@@ -51,7 +51,7 @@ METRICS = {
     "num_steps": "solver steps",
     "num_accepted_steps": "accepted solver steps",
     "num_rejected_steps": "rejected solver steps",
-    "d0_a": "d_a at t = 0, m",
+    "d0_a": "d_a at t = 0 (the nearest attacker's), m",
     "d0_e": "d_e at t = 0, m",
 }
 
@@ -60,14 +60,14 @@ def initial_margins(scenario: Scenario) -> dict[str, jax.Array]:
     """The t = 0 constraint figures of :func:`quadguard.scenario.spec.feasibility`, traceable
     (so a batch can flag infeasible draws instead of raising)."""
     ic, mission = scenario.initial, scenario.mission
-    geo = geometry(mission, ic.s0, ic.p0, scenario.attacker.p_a0)
+    geo = geometry(mission, ic.s0, ic.p0, scenario.p_a0)
     feasible = (
-        (geo.d_a > geo.Omega_a)
+        jnp.all(geo.d_a > geo.Omega_a)
         & (geo.d_e > mission.eps)
         & (geo.Omega_H > 2 * mission.eps)
         & (geo.d_e < geo.Omega_H)
     )
-    return {"d0_a": geo.d_a, "d0_e": geo.d_e, "feasible": feasible}
+    return {"d0_a": jnp.min(geo.d_a), "d0_e": geo.d_e, "feasible": feasible}
 
 
 def _trapezoid(y, t):
@@ -80,7 +80,7 @@ def point_metrics(scenario: Scenario, controller: AbstractController, t, y, meas
     S = outputs(scenario, controller, t, y, measured)
     out = {
         **{f"margin_{k}": S[f"margin_{k}"] for k in MARGIN_NAMES},
-        "d_a": S["d_a"],
+        "d_a": jnp.min(S["d_a"]),  # the nearest attacker's
         "d_e": S["d_e"],
         "speed_error": jnp.abs(S["sdot"] - S["v_d"]),
         "F": S["F"],
