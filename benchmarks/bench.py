@@ -194,6 +194,48 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
     }
 
 
+def bench_rhs_by_attackers(counts=(1, 2, 4, 8), n_eval: int = 1000) -> dict:
+    """The closed loop's right-hand side for the paper scenario with N attackers (copies
+    of the paper's attacker, their starts spread round the first one's), in us per
+    evaluation, for the default (D7: one safety row each in an exact QP) and for the
+    composite condition (weighted)."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from quadguard import scenarios
+    from quadguard.control import make_controller
+    from quadguard.simulate import closed_loop_vector_field, initial_state
+
+    base = scenarios.paper()
+    a0 = base.attackers[0]
+    out: dict = {}
+    for variant in ("default", "weighted"):
+        ctrl = make_controller("composite_barrier", variant)
+        out[variant] = {}
+        for n in counts:
+            angles = 2 * jnp.pi * jnp.arange(n) / n
+            starts = [a0.p_a0 + (jnp.array([jnp.cos(a), jnp.sin(a), 0.0]) - jnp.array([1.0, 0.0, 0.0])) for a in angles]
+            sc = dataclasses.replace(base, attackers=tuple(dataclasses.replace(a0, p_a0=q) for q in starts))
+            y0 = initial_state(sc, ctrl)
+
+            @eqx.filter_jit
+            def many(y, sc=sc, ctrl=ctrl):
+                def body(k, y):
+                    dy = closed_loop_vector_field(k * 1e-5, y, (sc, ctrl))
+                    return jax.tree_util.tree_map(lambda a, b: a + 1e-5 * b, y, dy)
+
+                return jax.lax.fori_loop(0, n_eval, body, y)
+
+            jax.block_until_ready(many(y0))
+            t = time.perf_counter()
+            jax.block_until_ready(many(y0))
+            out[variant][n] = (time.perf_counter() - t) / n_eval * 1e6
+    return out
+
+
 def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: float | None = None) -> dict:
     """Throughput of the batched sweep program (excluding compilation); ``rate_hz``:
     sampled-data control at that rate (the fixed-rate loop)."""
@@ -365,6 +407,8 @@ def main(argv=None) -> int:
             full = bench_full_horizon(args.full_horizon_batch, duration)
         print("sampled-data control at 200 Hz against the adaptive loop ...", flush=True)
         samp = bench_sampled(duration, 200.0, 4 if args.smoke else 32)
+        print("right-hand side by number of attackers ...", flush=True)
+        by_attackers = bench_rhs_by_attackers((1, 2) if args.smoke else (1, 2, 4, 8), 50 if args.smoke else 1000)
         print("animation of the paper run ...", flush=True)
         anim = bench_animate(duration)
     self_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -390,6 +434,8 @@ def main(argv=None) -> int:
             "sampled_200hz_paper_run_wall_s": samp["paper_run_wall_s"],
             "sweep_1000_T20_vehicle_200hz_wall_s": None if s1000_vehicle is None else s1000_vehicle["wall_s"],
             "sampled_200hz_sweep_speedup": samp["speedup"],
+            "rhs_us_by_attackers": by_attackers["default"],
+            "rhs_us_by_attackers_weighted": by_attackers["weighted"],
             "details": {
                 "sampled_200hz": samp,
                 "sweep_1000_T20_vehicle_200hz": s1000_vehicle,

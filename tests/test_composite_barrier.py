@@ -208,8 +208,8 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     sum leaves Step 1 a residual R <= rho_e + rho_a + 2 eps_r deltahat + slack |row_e|,
     so that k_p V_p' <= -k_p (K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|)) + k_p rho':
     the form V' <= -kappa V + rho of Theorem 5.1."""
-    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed, safety_softness=float("inf"))
-    n_att = 1 + seed % 3  # one, two or three attackers: one hard safety row each
+    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed)
+    n_att = 1 + seed % 3  # one, two or three attackers: one safety row for their sum
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
     vo = st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
@@ -218,20 +218,23 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
         lambda s_, p_, q: barrier.barrier_terms(KN.mission, s_, p_, q), (st.s, plant.p, p_a), (sf.sigma, sf.alpha_v, va_hat)
     )
     G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a)  # (1 + N, N, 3)
+    G1_safe = jnp.sum(G1[1:], axis=0)  # the safety row's: of sum_i eta_a,i^2/2
     (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
     dh = np.asarray(st.delta_hat)
-    r = [float(dh @ np.asarray(rows_r(G1[j]))) for j in range(1 + n_att)]  # sum_i deltahat_i r(|G_1,ji|)
-    eta_e, eta_a = float(sf.eta_e), np.asarray(sf.eta_a)
-    for i in range(n_att):
-        assert float(terms_dot[1 + i]) <= g_a * eta_a[i] ** 2 * (1 - abs(eta_a[i]) / c_a) - r[1 + i] + 1e-10
+    r_e, r_a = float(dh @ np.asarray(rows_r(G1[0]))), float(dh @ np.asarray(rows_r(G1_safe)))
+    eta_e, eta_a = float(sf.eta_e), float(np.linalg.norm(np.asarray(sf.eta_a)))
+    Va_dot = float(jnp.sum(terms_dot[1:]))
+    Ve_dot = terms_dot[0]
+    assert Va_dot <= g_a * eta_a**2 * (1 - eta_a / c_a) - r_a + 1e-10
     grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
     w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.path, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a, axis=-1)) ** 2) + EPS_R**2)
     g_s_col = (grad_e[0][0] / w) ** 2 if yield_path_speed else 0.0
     row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + g_s_col + EPS_R**2))
     slack = float(sf.slack) * row_e
-    assert float(terms_dot[0]) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r[0] + slack + 1e-10
+    assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r_e + slack + 1e-10
     R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat))
-    bound = _rho(g_e, GAINS.K_e, c_e) + n_att * _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
+    # the robust terms of the rows bound those of Step 1 within 2 eps_r per attacker
+    bound = _rho(g_e, GAINS.K_e, c_e) + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
     assert R <= bound + 1e-10, (R, bound)
 
 

@@ -75,11 +75,6 @@ Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
 
 
-#: D7's default weight of each safety row's slack with several attackers (against the
-#: tracking row's 1): the safety rows yield only where they exclude each other
-SAFETY_WEIGHT = 1e3
-
-
 class CompositeBarrierState(eqx.Module):
     """Controller state: path parameter, position-loop estimates, attitude loop."""
 
@@ -90,6 +85,14 @@ class CompositeBarrierState(eqx.Module):
     mu_m_hat: Scalar  # bound of the attitude-lag/N_1 term       (31)
     attitude: AttitudeState
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
+
+
+def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
+    """D7's two barriers from the terms of V_p: tracking ``eta_e^2/2`` and safety
+    ``sum_i eta_a,i^2/2`` (one attacker: the terms themselves)."""
+    if terms.shape[0] == 2:
+        return terms
+    return jnp.stack([terms[0], jnp.sum(terms[1:])])
 
 
 def _pairs(A: Float[Array, "N 3"], B: Float[Array, "N 3"]) -> Scalar:
@@ -149,7 +152,6 @@ class CompositeBarrier(AbstractController):
     growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
-    safety_softness: float | None = eqx.field(static=True, default=None)
     yield_path_speed: bool = eqx.field(static=True, default=False)
     observer: AttackerObserver = AttackerObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
@@ -240,8 +242,8 @@ class CompositeBarrier(AbstractController):
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
-        if self.step1 == "rows":  # the two barriers' gradients, and their sums
-            per_barrier, terms = jax.jacrev(lambda *a: (barrier_terms(*a),) * 2, argnums=(1, 2, 3), has_aux=True)(
+        if self.step1 == "rows":  # the two rows' barriers (tracking; safety), their gradients and sums
+            per_barrier, terms = jax.jacrev(lambda *a: (_row_barriers(barrier_terms(*a)),) * 2, argnums=(1, 2, 3), has_aux=True)(
                 mission, s, p, p_a
             )
             J_s, J_p, J_pa = per_barrier
@@ -286,15 +288,6 @@ class CompositeBarrier(AbstractController):
         (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18))."""
         return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2)
 
-    def _safety_weight(self, n_attackers: int) -> float:
-        """D7's weight of a safety row's slack: ``safety_softness``, or by default hard
-        (``inf``) for one attacker and ``SAFETY_WEIGHT`` for several, whose hard rows
-        can exclude each other (a pincer: two attackers closing from opposite sides
-        ask for decrease along opposite directions, ``b_1 + b_2 < 0``)."""
-        if self.safety_softness is not None:
-            return self.safety_softness
-        return float("inf") if n_attackers == 1 else SAFETY_WEIGHT
-
     def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
 
@@ -305,19 +298,30 @@ class CompositeBarrier(AbstractController):
 
         with (g_s,i, G_2,i, -G_1,i) the gradients of eta_i^2/2, alpha_e the D1 law on the
         tracking barrier alone and w = |dp_d/ds|, so that sigma is weighed in m/s.
+
+        With N attackers the safety row is that of their sum, eta_a^2/2 := sum_j
+        eta_a,j^2/2 (|eta_a| the norm of (eta_a,1, ..., eta_a,N)), with G_1,a^T vhat_a and
+        deltahat r(|G_1,a|) summed over the attackers. Bounding the sum bounds every
+        term: the row keeps |eta_a| below max(|eta_a(0)|, c_a), so every attacker stays
+        at least 1/c_a outside its Omega_a,i. One row for all of them, rather than one
+        each, because the attackers' rows can exclude each other (two attackers closing
+        from opposite sides ask for decrease in opposite directions) while their sum is
+        one condition, met by any velocity with enough component along its gradient; and
+        the QP stays two rows, so its cost does not grow with N.
         Returns (alpha_v, sigma, delta)."""
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
-        J_s, J_p, J_pa = per_barrier  # rows: tracking, then one safety row per attacker
-        m = J_s.shape[0]
-        G_1 = -J_pa.reshape(m, -1)  # row j: -d(eta_j^2/2)/dp_a, every attacker's block side by side
-        K = jnp.stack([jnp.asarray(gains.K_e)] + [jnp.asarray(gains.K_a)] * (m - 1))
-        eta = jnp.concatenate([e_e[None], e_a])
-        gamma = jnp.asarray(self.growth[:1] + self.growth[1:] * (m - 1), dtype=jnp.float64)
-        c = jnp.asarray(self.ceiling[:1] + self.ceiling[1:] * (m - 1), dtype=jnp.float64)
-        # deltahat_i r(|G_1,ji|): each attacker's robust term in each row
-        G_1_blocks = G_1.reshape(m, -1, 3)
-        robust = jnp.stack([delta_hat @ robust_gain(jnp.sum(G_1_blocks[j] ** 2, axis=1), eps_r) for j in range(m)])
+        J_s, J_p, J_pa = per_barrier  # rows: tracking, then safety (every attacker's barrier summed)
+        G_1 = -J_pa.reshape(2, -1)  # row j: -d(row j's barrier)/dp_a, every attacker's block side by side
+        K = jnp.stack([jnp.asarray(gains.K_e), jnp.asarray(gains.K_a)])
+        # the safety row's eta: |eta_a| for one attacker, |(eta_a,1, ..., eta_a,N)| for several
+        eta_safe = jnp.abs(e_a[0]) if e_a.shape[0] == 1 else jnp.sqrt(e_a @ e_a)
+        eta = jnp.stack([e_e, eta_safe])
+        gamma = jnp.asarray(self.growth, dtype=jnp.float64)
+        c = jnp.asarray(self.ceiling, dtype=jnp.float64)
+        # sum_i deltahat_i r(|G_1,ji|): each attacker's robust term in each row
+        G_1_blocks = G_1.reshape(2, -1, 3)
+        robust = jnp.stack([delta_hat @ robust_gain(jnp.sum(G_1_blocks[j] ** 2, axis=1), eps_r) for j in range(2)])
         comp = G_1 @ va_hat.ravel() - robust
         alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0])
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
@@ -330,7 +334,7 @@ class CompositeBarrier(AbstractController):
             rows, x0, allowed = J_p, alpha_e, allowed - J_s * v_d
         scale = jnp.sqrt(jnp.sum(rows**2, axis=1) + eps_r**2)
         sol = project_rows(
-            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness] + [self._safety_weight(m - 1)] * (m - 1))
+            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf])
         )
         sigma = sol.x[3] / w if self.yield_path_speed else v_d
         return sol.x[:3], sigma, sol.slack[0]

@@ -5,11 +5,13 @@ Drawn in the frame of the figures (x, y, altitude = -z; the paper's z points dow
 * the vehicle: its body axes b_1, b_2 (thin) and the four rotors of an X frame on the
   arms, turned by R(Theta) of eq (1); drawn enlarged (the factor is in the legend) so
   that it reads at the scale of the path;
-* the attacker and its ball d_a = Omega_a(s);
+* every attacker and its ball d_a,i = Omega_a,i(s) (each attacker in its own colour
+  when there are several);
 * p_d(s, d_a) with the tube d_e < Omega_H(s, d_a) around it, shown as the ring of radius
   Omega_H at the current p_d, normal to the path;
 * the path flown so far, and the desired path;
-* on the right, d_e(t) against Omega_H and eps, and d_a(t) against Omega_a, with a cursor.
+* on the right, d_e(t) against Omega_H and eps, and d_a,i(t) against Omega_a,i of each
+  attacker, with a cursor; the title gives the nearest threat's margin.
 
 The writer is matplotlib's ``FFMpegWriter`` on the ffmpeg binary that ``imageio-ffmpeg``
 bundles (no system ffmpeg), H.264 in an MP4; a ``.gif`` path, or a missing
@@ -29,7 +31,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from quadguard.errors import QuadguardError
-from quadguard.plots.style import COLOURS, DOUBLE_COLUMN, _styled, to_figure_frame
+from quadguard.plots.style import COLOURS, DOUBLE_COLUMN, _styled, attacker_colour, per_attacker, to_figure_frame
 from quadguard.simulate import SimulationResult
 
 
@@ -94,7 +96,8 @@ def animate_signals(
     Args:
         name: the scenario's name (for the title).
         t, S: saved times and signals (``p``, ``p_a``, ``p_d``, ``Theta``, ``d_e``,
-            ``Omega_H``, ``eps``, ``d_a``, ``Omega_a``), as in a SimulationResult.
+            ``Omega_H``, ``eps``, ``d_a``, ``Omega_a``), as in a SimulationResult
+            (``p_a`` (T, N, 3), ``d_a`` and ``Omega_a`` (T, N); (T, 3) and (T,) are one attacker).
         fps: frames per second of the video.
         speed: seconds of flight per second of video.
         arm_m: the vehicle's arm length, m (drawn enlarged).
@@ -111,10 +114,14 @@ def animate_signals(
     frame_t = np.linspace(t[0], t[-1], n_frames)
     idx = np.clip(np.searchsorted(t, frame_t), 0, t.size - 1)
 
-    p, p_a, p_d = to_figure_frame(S["p"]), to_figure_frame(S["p_a"]), to_figure_frame(S["p_d"])
+    p, p_d = to_figure_frame(S["p"]), to_figure_frame(S["p_d"])
+    p_a = to_figure_frame(per_attacker(S["p_a"], vector=True))  # (T, N, 3)
+    d_a, Om_a = per_attacker(S["d_a"]), per_attacker(S["Omega_a"])  # (T, N)
+    n = p_a.shape[1]
+    colours = [attacker_colour(i, n) for i in range(n)]
     R = _rotations(S["Theta"])
     flip = np.diag([1.0, 1.0, -1.0])
-    pts = np.concatenate([p, p_a, p_d])
+    pts = np.concatenate([p, p_a.reshape(-1, 3), p_d])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     span = np.maximum(hi - lo, 0.25 * (hi - lo).max()) * 1.1 + 1.0  # true aspect, no flat axis
     centre, half = (lo + hi) / 2, span / 2
@@ -141,12 +148,14 @@ def animate_signals(
 
     ax.plot(*p_d.T, color=COLOURS["desired"], lw=0.8, ls="--", label="p_d")
     (flown,) = ax.plot([], [], [], color=COLOURS["vehicle"], lw=1.2, label="flown")
-    (att_trace,) = ax.plot([], [], [], color=COLOURS["attacker"], lw=0.8, alpha=0.6)
-    (att_dot,) = ax.plot([], [], [], "o", color=COLOURS["attacker"], ms=4, label="attacker")
+    att_traces, att_dots = [], []
+    for i, c in enumerate(colours):
+        att_traces.append(ax.plot([], [], [], color=c, lw=0.8, alpha=0.6)[0])
+        att_dots.append(ax.plot([], [], [], "o", color=c, ms=4, label="attacker" if n == 1 else f"attacker {i + 1}")[0])
     (ring,) = ax.plot([], [], [], color=COLOURS["bound"], lw=1.0, label="d_e = Omega_H ring")
     arm_lines = [ax.plot([], [], [], color="0.15", lw=1.2)[0] for _ in range(2)]
     rotor_lines = [ax.plot([], [], [], color=c, lw=1.0)[0] for c in ("C3", "C3", "C0", "C0")]
-    ball = [ax.plot([], [], [], color=COLOURS["attacker"], lw=0.6, alpha=0.6)[0] for _ in sphere]
+    balls = [[ax.plot([], [], [], color=c, lw=0.6, alpha=0.6)[0] for _ in sphere] for c in colours]
     ax.set_xlim(centre[0] - half[0], centre[0] + half[0])
     ax.set_ylim(centre[1] - half[1], centre[1] + half[1])
     ax.set_zlim(centre[2] - half[2], centre[2] + half[2])
@@ -165,18 +174,25 @@ def animate_signals(
     ax_e.axhline(float(np.asarray(S["eps"]).ravel()[0]), color=COLOURS["eps"], lw=0.8, ls=":", label="eps")
     ax_e.set_ylabel("tracking (m)")
     ax_e.legend(fontsize=7, frameon=False, loc="upper right")
-    ax_a.plot(t, S["d_a"], color=COLOURS["attacker"], lw=1.0, label="d_a")
-    ax_a.plot(t, S["Omega_a"], color=COLOURS["bound"], lw=1.0, ls="--", label="Omega_a")
+    common = bool(np.allclose(Om_a, Om_a[:, :1], rtol=0.0, atol=1e-12, equal_nan=True))
+    for i, c in enumerate(colours):
+        ax_a.plot(t, d_a[:, i], color=c, lw=1.0, label="d_a" if n == 1 else f"d_a,{i + 1}")
+        if not common:
+            ax_a.plot(t, Om_a[:, i], color=c, lw=1.0, ls="--", label=f"Omega_a,{i + 1}")
+    if common:
+        ax_a.plot(t, Om_a[:, 0], color=COLOURS["bound"], lw=1.0, ls="--", label="Omega_a")
     ax_a.set_ylabel("safety (m)")
     ax_a.set_xlabel("t (s)")
-    ax_a.legend(fontsize=7, frameon=False, loc="upper right")
+    ax_a.legend(fontsize=7, frameon=False, loc="upper right", ncol=1 if n == 1 else 2)
+    nearest = np.min(d_a - Om_a, axis=1)  # the nearest threat's margin
     cursors = [a.axvline(t[0], color="0.3", lw=0.8) for a in (ax_e, ax_a)]
 
     def draw(k: int) -> None:
         i = idx[k]
         flown.set_data_3d(*p[: i + 1].T)
-        att_trace.set_data_3d(*p_a[: i + 1].T)
-        att_dot.set_data_3d([p_a[i, 0]], [p_a[i, 1]], [p_a[i, 2]])
+        for j in range(n):
+            att_traces[j].set_data_3d(*p_a[: i + 1, j].T)
+            att_dots[j].set_data_3d([p_a[i, j, 0]], [p_a[i, j, 1]], [p_a[i, j, 2]])
         e1, e2 = _ring_basis(tangent[i])
         th = np.linspace(0, 2 * np.pi, 40)
         rr = p_d[i] + S["Omega_H"][i] * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
@@ -189,13 +205,14 @@ def animate_signals(
         for j, line in enumerate(rotor_lines):
             c = tips[j] + rotor_r * circle @ Rw.T
             line.set_data_3d(*c.T)
-        r_a = float(S["Omega_a"][i])
-        for line, circ in zip(ball, sphere):
-            line.set_data_3d(*(p_a[i] + r_a * circ).T)
+        for j in range(n):
+            r_a = float(Om_a[i, j])
+            for line, circ in zip(balls[j], sphere):
+                line.set_data_3d(*(p_a[i, j] + r_a * circ).T)
         for c in cursors:
             c.set_xdata([t[i], t[i]])
         title.set_text(
-            f"{name}: t = {t[i]:5.2f} s,  d_a - Omega_a = {S['d_a'][i] - S['Omega_a'][i]:.2f} m,"
+            f"{name}: t = {t[i]:5.2f} s,  {'d_a - Omega_a' if n == 1 else 'min_i d_a,i - Omega_a,i'} = {nearest[i]:.2f} m,"
             f"  Omega_H - d_e = {S['Omega_H'][i] - S['d_e'][i]:.2f} m"
         )
 

@@ -1,5 +1,6 @@
-"""Figures that compare controllers on one scenario: d_a overlaid, the trajectories
-overlaid, and the three margins per controller (written by :mod:`quadguard.study.compare`)."""
+"""Figures that compare controllers on one scenario: d_a overlaid (per attacker, with the
+nearest threat's margin, when there are several), the trajectories overlaid, and the
+margins per controller (written by :mod:`quadguard.study.compare`)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ _MARGIN_LABEL = {
     "lower": r"$d_\mathrm{e} - \varepsilon$",
     "bound": r"$\Omega_\mathrm{H} - 2\varepsilon$",
 }
+#: the safety margin's label with several attackers: the nearest threat's
+_NEAREST_SAFETY_LABEL = r"$\min_i\,(d_{\mathrm{a},i} - \Omega_{\mathrm{a},i})$"
 
 #: figure files written by :func:`write_comparison_figures`
 COMPARISON_FIGURES: tuple[str, ...] = (
@@ -30,7 +33,8 @@ COMPARISON_FIGURES: tuple[str, ...] = (
 def plot_margin_comparison(results: Mapping[str, SimulationResult]):
     """Every constraint margin of every controller against time, one panel per
     constraint; each violation interval is shaded in the run's colour and labelled
-    with its depth and duration.
+    with its depth and duration. With several attackers the safety panel is the
+    nearest threat's margin ``min_i (d_a,i - Omega_a,i)`` (``margin_safety``).
 
     Returns:
         A matplotlib Figure (Agg canvas, no pyplot state).
@@ -41,9 +45,11 @@ def plot_margin_comparison(results: Mapping[str, SimulationResult]):
 
     from quadguard.plots import figures as plots
     from quadguard.metrics import violation_intervals
+    from quadguard.plots.style import per_attacker
 
     if not results:
         raise QuadguardError("pass the runs to compare as a non-empty dict {controller name: SimulationResult}")
+    several = any(per_attacker(r.signals["d_a"]).shape[1] > 1 for r in results.values())
     with matplotlib.rc_context(dict(plots.STYLE)):
         fig = Figure(figsize=(plots.DOUBLE_COLUMN, 6.0), layout="constrained")
         FigureCanvasAgg(fig)
@@ -71,7 +77,8 @@ def plot_margin_comparison(results: Mapping[str, SimulationResult]):
                         ha="left", va="bottom", zorder=6,
                         bbox=dict(boxstyle="square,pad=0.15", fc="white", ec="none", alpha=0.8))
             ax.axhline(0.0, color="k", lw=0.7)
-            ax.set_ylabel(f"{_MARGIN_LABEL[name]} (m)")
+            label = _NEAREST_SAFETY_LABEL if (several and name == "safety") else _MARGIN_LABEL[name]
+            ax.set_ylabel(f"{label} (m)")
             # keep the bulk visible when a run blows up at its end
             bulk = [
                 np.percentile(np.asarray(r.signals[f"margin_{name}"])[np.isfinite(r.signals[f"margin_{name}"])], 99)

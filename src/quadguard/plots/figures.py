@@ -45,6 +45,11 @@ from quadguard.errors import QuadguardError
 from quadguard.simulate import SimulationResult
 
 from quadguard.plots.style import (  # noqa: F401
+    ATTACKER_COLOURS,
+    attacker_colour,
+    _attacker_signal,
+    _n_attackers,
+    _safety_margins,
     SINGLE_COLUMN,
     DOUBLE_COLUMN,
     DPI,
@@ -73,10 +78,49 @@ from quadguard.plots.style import (  # noqa: F401
 # --- Fig 4: safety --------------------------------------------------------------------------
 
 
+def _d_label(i: int, n: int) -> str:
+    """``d_a`` of attacker ``i`` (0-based) of ``n``, in mathtext."""
+    return r"$d_\mathrm{a}$" if n == 1 else rf"$d_{{\mathrm{{a}},{i + 1}}}$"
+
+
+def _Omega_label(i: int, n: int) -> str:
+    return r"$\Omega_\mathrm{a}$" if n == 1 else rf"$\Omega_{{\mathrm{{a}},{i + 1}}}$"
+
+
+_NEAREST_LABEL = r"$\min_i\,(d_{\mathrm{a},i} - \Omega_{\mathrm{a},i})$"
+
+
+def _common_bound(Om: np.ndarray) -> bool:
+    """Whether every attacker has the same ``Omega_a,i(s(t))`` (one curve serves all)."""
+    return bool(np.allclose(Om, Om[:, :1], rtol=0.0, atol=1e-12, equal_nan=True))
+
+
+def _shade_margin(ax: Axes, t: np.ndarray, margin: np.ndarray, label: str | None = None) -> list:
+    """Red spans where ``margin < 0`` (as :func:`~quadguard.plots.style._mark_violations`,
+    for a margin that is not one of the result's ``margin_*`` signals)."""
+    from quadguard.metrics import violation_intervals
+    from quadguard.plots.style import _span_extent
+
+    patches = []
+    for iv in violation_intervals(t, margin):
+        a, b = _span_extent(t, iv)
+        patch = ax.axvspan(a, b, color=COLOURS["violation"], alpha=0.18, lw=0, zorder=0)
+        patch.set_gid("violation")
+        patches.append(patch)
+    if patches and label:
+        patches[0].set_label(label)
+    return patches
+
+
 @_styled
 def plot_safety(result: SimulationResult, ax: Axes | None = None) -> Figure | Axes:
     """Fig 4: the attacker distance ``d_a(t)`` against the safety bound
     ``Omega_a(s(t))`` of eq (8).
+
+    With several attackers: each attacker's ``d_a,i`` in its colour against its bound
+    ``Omega_a,i`` (one dashed curve when every attacker has the same bound), and the
+    nearest threat's margin ``min_i (d_a,i - Omega_a,i)`` (dotted), whose negative
+    stretches are the shaded safety violations.
 
     Args:
         result: a finished run.
@@ -85,17 +129,56 @@ def plot_safety(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
     Returns:
         The new Figure, or ``ax``.
     """
-    ax, fig = _axes_or_new(ax)
     t = _times(result)
-    d_a, Om = _signal(result, "d_a"), _signal(result, "Omega_a")
-    ax.plot(t, d_a, color=COLOURS["vehicle"], label=r"$d_\mathrm{a}$")
-    ax.plot(t, Om, color=COLOURS["bound"], ls="--", label=r"$\Omega_\mathrm{a}(s)$")
-    _finish_time_axes(
-        ax, result,
-        [(t, d_a, COLOURS["vehicle"], r"$d_\mathrm{a}$", "m"), (t, Om, COLOURS["bound"], r"$\Omega_\mathrm{a}$", "m")],
-        r"distance $d_\mathrm{a}$ (m)",
-    )
+    d_a, Om = _attacker_signal(result, "d_a"), _attacker_signal(result, "Omega_a")
+    n = d_a.shape[1]
+    if n == 1:
+        ax, fig = _axes_or_new(ax)
+        d_a, Om = d_a[:, 0], Om[:, 0]
+        ax.plot(t, d_a, color=COLOURS["vehicle"], label=r"$d_\mathrm{a}$")
+        ax.plot(t, Om, color=COLOURS["bound"], ls="--", label=r"$\Omega_\mathrm{a}(s)$")
+        _finish_time_axes(
+            ax, result,
+            [(t, d_a, COLOURS["vehicle"], r"$d_\mathrm{a}$", "m"), (t, Om, COLOURS["bound"], r"$\Omega_\mathrm{a}$", "m")],
+            r"distance $d_\mathrm{a}$ (m)",
+        )
+        return fig if fig is not None else ax
+    ax, fig = _axes_or_new(ax, height=2.8)
+    common = _common_bound(Om)
+    series = []
+    for i in range(n):
+        colour = attacker_colour(i, n)
+        ax.plot(t, d_a[:, i], color=colour, label=f"{_d_label(i, n)} (attacker {i + 1})")
+        series.append((t, d_a[:, i], colour, _d_label(i, n), "m"))
+        if not common:
+            ax.plot(t, Om[:, i], color=colour, ls="--", lw=0.9, label=_Omega_label(i, n) + "$(s)$")
+            series.append((t, Om[:, i], colour, _Omega_label(i, n), "m"))
+    if common:
+        ax.plot(t, Om[:, 0], color=COLOURS["bound"], ls="--", label=r"$\Omega_{\mathrm{a},i}(s)$, every attacker")
+        series.append((t, Om[:, 0], COLOURS["bound"], r"$\Omega_\mathrm{a}$", "m"))
+    margin = _signal(result, "margin_safety")
+    ax.plot(t, margin, color=COLOURS["vehicle"], ls=":", lw=1.1, label="nearest threat " + _NEAREST_LABEL)
+    series.append((t, margin, COLOURS["vehicle"], "nearest-threat margin", "m"))
+    ax.axhline(0.0, color="0.3", lw=0.5, zorder=1)
+    _finish_time_axes(ax, result, series, r"distance $d_{\mathrm{a},i}$, margin (m)", legend=False)
+    ax.legend(loc="best", ncol=2, columnspacing=1.0)
     return fig if fig is not None else ax
+
+
+def _stop_marks(ax: Axes, results: Mapping[str, SimulationResult], label: bool) -> None:
+    """Each early stop as a vertical line in its run's colour; with ``label``, its reason
+    above the axes (stacked when several runs stop)."""
+    t_first = min(float(_times(r)[0]) for r in results.values())
+    t_last = max(float(_times(r)[-1]) for r in results.values())
+    n_stops = 0
+    for i, (name, res) in enumerate(results.items()):
+        if res.status == "completed":
+            continue
+        colour = RUN_COLOURS[i % len(RUN_COLOURS)]
+        t_end = float(_times(res)[-1])
+        _mark_stop(ax, res, colour=colour, text=f"{name} {stop_reason(res, detail=False)}", level=n_stops,
+                   label=label, ha="left" if t_end - t_first < 0.5 * (t_last - t_first) else "right")
+        n_stops += 1
 
 
 @_styled
@@ -106,6 +189,11 @@ def plot_safety_comparison(results: Mapping[str, SimulationResult], ax: Axes | N
     Safety violations (``margin_safety < 0``) are shaded red; a run that ended early
     gets a vertical line in its colour.
 
+    With several attackers the figure has one panel per attacker (``d_a,i`` against
+    ``Omega_a,i`` of every controller, that attacker's violations shaded) and a last
+    panel with the nearest threat's margin ``min_i (d_a,i - Omega_a,i)`` of every
+    controller; ``ax`` is then a sequence of ``N + 1`` Axes.
+
     Args:
         results: controller name -> run, in legend order.
         ax: Axes to draw on; a new single-column Figure when ``None``.
@@ -114,6 +202,9 @@ def plot_safety_comparison(results: Mapping[str, SimulationResult], ax: Axes | N
         The new Figure, or ``ax``.
     """
     _check_results(results)
+    n = max(_n_attackers(r) for r in results.values())
+    if n > 1:
+        return _safety_comparison_panels(results, n, ax)
     ax, fig = _axes_or_new(ax, height=2.9)
     series, handles, n_stops = [], [], 0
     t_first = min(float(_times(r)[0]) for r in results.values())
@@ -121,7 +212,7 @@ def plot_safety_comparison(results: Mapping[str, SimulationResult], ax: Axes | N
     for i, (name, res) in enumerate(results.items()):
         colour = RUN_COLOURS[i % len(RUN_COLOURS)]
         t = _times(res)
-        d_a, Om = _signal(res, "d_a"), _signal(res, "Omega_a")
+        d_a, Om = _attacker_signal(res, "d_a")[:, 0], _attacker_signal(res, "Omega_a")[:, 0]
         (line,) = ax.plot(t, d_a, color=colour, label=name)
         handles.append(line)
         ax.plot(t, Om, color=colour, ls="--", lw=0.9)
@@ -146,6 +237,68 @@ def plot_safety_comparison(results: Mapping[str, SimulationResult], ax: Axes | N
     else:
         ax.legend(handles=handles, loc="best")
     return fig if fig is not None else ax
+
+
+def _safety_comparison_panels(results: Mapping[str, SimulationResult], n: int, ax) -> Figure | Sequence[Axes]:
+    """:func:`plot_safety_comparison` with ``n > 1`` attackers: a panel per attacker and
+    one of the nearest threat's margin."""
+    fig = None
+    if ax is None:
+        fig = _new_figure(SINGLE_COLUMN, 1.55 * (n + 1) + 0.8)
+        axes = list(fig.subplots(n + 1, 1, sharex=True))
+    else:
+        axes = [ax] if isinstance(ax, Axes) else list(ax)
+        if len(axes) != n + 1:
+            raise QuadguardError(
+                f"with {n} attackers the safety comparison draws {n + 1} panels (one per attacker and the "
+                f"nearest threat's margin); pass {n + 1} Axes, or none"
+            )
+    runs = list(results.values())
+    handles = []
+    for i, (name, res) in enumerate(results.items()):
+        handles.append(Line2D([], [], color=RUN_COLOURS[i % len(RUN_COLOURS)], label=name))
+    for k, a in enumerate(axes[:n]):  # attacker k: d_a,k against Omega_a,k of each run
+        series = []
+        for i, (name, res) in enumerate(results.items()):
+            if _n_attackers(res) <= k:
+                continue
+            colour = RUN_COLOURS[i % len(RUN_COLOURS)]
+            t = _times(res)
+            d_a, Om = _attacker_signal(res, "d_a")[:, k], _attacker_signal(res, "Omega_a")[:, k]
+            a.plot(t, d_a, color=colour)
+            a.plot(t, Om, color=colour, ls="--", lw=0.9)
+            series += [(t, d_a, colour, rf"{_d_label(k, n)} ({name})", "m"), (t, Om, colour, _Omega_label(k, n), "m")]
+            handles += _shade_margin(a, t, _safety_margins(res)[:, k], f"{name} violated: safety (attacker {k + 1})")
+        _apply_view(a, series)
+        a.set_ylabel(f"attacker {k + 1}: {_d_label(k, n)} (m)")
+    a = axes[n]  # the nearest threat's margin
+    series = []
+    a.axhline(0.0, color="0.3", lw=0.6, zorder=1)
+    for i, (name, res) in enumerate(results.items()):
+        colour = RUN_COLOURS[i % len(RUN_COLOURS)]
+        t = _times(res)
+        margin = _signal(res, "margin_safety")
+        a.plot(t, margin, color=colour)
+        series.append((t, margin, colour, f"margin ({name})", "m"))
+        _mark_violations(a, res, names=("safety",), label=False)
+    _apply_view(a, series)
+    a.set_ylabel("nearest threat\n" + _NEAREST_LABEL + " (m)")
+    for k, a in enumerate(axes):
+        _stop_marks(a, results, label=(k == 0))
+        _time_limits(a, runs)
+        a.grid(True, which="major")
+        handles += [h for h in a.get_legend_handles_labels()[0] if "off scale" in h.get_label()]
+    axes[-1].set_xlabel(_TIME_LABEL)
+    handles += [
+        Line2D([], [], color="0.2", label=r"$d_{\mathrm{a},i}$ (solid)"),
+        Line2D([], [], color="0.2", ls="--", lw=0.9, label=r"$\Omega_{\mathrm{a},i}(s)$ of that run (dashed)"),
+    ]
+    if fig is not None:
+        fig.align_ylabels(axes)
+        fig.legend(handles=handles, loc="outside lower center", ncol=2)
+        return fig
+    axes[0].legend(handles=handles, loc="best")
+    return axes
 
 
 # --- Fig 5: trajectories ----------------------------------------------------------------------
@@ -191,22 +344,40 @@ def _draw_circle_top(ax: Axes, obstacle) -> None:
 
 
 def _path_lines(results: Mapping[str, SimulationResult], single: bool):
-    """``(name, colour, p, p_d, p_a, result)`` for each run."""
+    """``(name, colour, p, p_d, p_a, result)`` for each run; ``p_a`` is ``(T, N, 3)``."""
     rows = []
     for i, (name, res) in enumerate(results.items()):
         colour = COLOURS["vehicle"] if single else RUN_COLOURS[i % len(RUN_COLOURS)]
-        rows.append((name, colour, _signal(res, "p"), _signal(res, "p_d"), _signal(res, "p_a"), res))
+        rows.append((name, colour, _signal(res, "p"), _signal(res, "p_d"), _attacker_signal(res, "p_a"), res))
     return rows
 
 
-def _space_view(rows, obstacles) -> tuple[list[tuple[float, float]], bool]:
-    """Per-axis (x, y, altitude) view limits over every drawn path and the obstacles'
-    footprints; clipped when a path runs away by orders of magnitude."""
+def _closest_approaches(res: SimulationResult) -> list[tuple[np.ndarray, float, np.ndarray, int]]:
+    """For each attacker of ``res``: its position at its closest approach (figure frame:
+    x, y, altitude), ``Omega_a,i`` there, the vehicle's position then, and the attacker's
+    index; attackers whose distance is never finite are left out."""
+    p, p_a = _signal(res, "p"), _attacker_signal(res, "p_a")
+    d_a, Om = _attacker_signal(res, "d_a"), _attacker_signal(res, "Omega_a")
+    out = []
+    for i in range(d_a.shape[1]):
+        ok = np.isfinite(d_a[:, i]) & np.isfinite(Om[:, i]) & np.all(np.isfinite(p_a[:, i]), axis=1)
+        if not ok.any():
+            continue
+        k = int(np.argmin(np.where(ok, d_a[:, i], np.inf)))
+        fig_frame = np.array([1.0, 1.0, -1.0])
+        out.append((p_a[k, i] * fig_frame, float(Om[k, i]), p[k] * fig_frame, i))
+    return out
+
+
+def _space_view(rows, obstacles, balls=()) -> tuple[list[tuple[float, float]], bool]:
+    """Per-axis (x, y, altitude) view limits over every drawn path, the obstacles'
+    footprints and the ``balls`` (``(centre, radius, ...)``); clipped when a path runs
+    away by orders of magnitude."""
     limits, clipped = [], False
     for k in range(3):
         vals = []
         for _, _, p, p_d, p_a, _ in rows:
-            for q in (p, p_d, p_a):
+            for q in (p, p_d, *(p_a[:, i] for i in range(p_a.shape[1]))):
                 vals.append(q[:, k] if k < 2 else _altitude(q))
         v = _robust_view(np.concatenate(vals))
         if v is None:
@@ -217,28 +388,44 @@ def _space_view(rows, obstacles) -> tuple[list[tuple[float, float]], bool]:
         if k < 2:  # obstacles' footprints stay in view (their height is cut to the paths')
             for ob in obstacles:
                 lo, hi = min(lo, ob[k] - ob[2]), max(hi, ob[k] + ob[2])
+        for centre, r, *_ in balls:
+            lo, hi = min(lo, centre[k] - r), max(hi, centre[k] + r)
         if hi - lo < 1e-6:
             lo, hi = lo - 0.5, hi + 0.5
         limits.append((lo, hi))
     return limits, clipped
 
 
-def _style_legend_handles(single: bool, rows, any_obstacle: bool, stopped: bool) -> list:
+def _rows_attackers(rows) -> int:
+    return max(r[4].shape[1] for r in rows)
+
+
+def _style_legend_handles(single: bool, rows, any_obstacle: bool, stopped: bool, balls: bool = False) -> list:
     h = []
+    n = _rows_attackers(rows)
     if single:
         h.append(Line2D([], [], color=COLOURS["vehicle"], label=r"quadrotor $p$"))
         h.append(Line2D([], [], color=COLOURS["desired"], ls="--", lw=0.9, label=r"desired $p_\mathrm{d}$"))
-        h.append(Line2D([], [], color=COLOURS["attacker"], ls="-", label=r"attacker $p_\mathrm{a}$"))
+        if n == 1:
+            h.append(Line2D([], [], color=COLOURS["attacker"], ls="-", label=r"attacker $p_\mathrm{a}$"))
+        else:
+            h += [Line2D([], [], color=attacker_colour(i, n), ls="-", label=rf"attacker {i + 1} $p_{{\mathrm{{a}},{i + 1}}}$")
+                  for i in range(n)]
     else:
         for name, colour, *_ in rows:
             h.append(Line2D([], [], color=colour, label=name))
         h.append(Line2D([], [], color="0.2", label=r"quadrotor $p$"))
         h.append(Line2D([], [], color="0.2", ls="--", lw=0.8, label=r"desired $p_\mathrm{d}$"))
-        h.append(Line2D([], [], color="0.2", ls=":", lw=1.1, label=r"attacker $p_\mathrm{a}$"))
+        h.append(Line2D([], [], color="0.2", ls=":", lw=1.1,
+                        label=r"attacker $p_\mathrm{a}$" if n == 1 else rf"attackers $p_{{\mathrm{{a}},i}}$ ({n})"))
     h.append(Line2D([], [], ls="", marker="o", mfc="white", mec="0.2", ms=4, label="start"))
     h.append(Line2D([], [], ls="", marker="s", mfc="0.2", mec="0.2", ms=3.5, label="end"))
     if stopped:
         h.append(Line2D([], [], ls="", marker="X", mfc="0.2", mec="0.2", ms=5, label="end (stopped early)"))
+    if balls:
+        h.append(Patch(fc="0.55", ec="0.35", alpha=0.35,
+                       label=r"$\Omega_{\mathrm{a},i}$ ball at closest approach" if n > 1
+                       else r"$\Omega_\mathrm{a}$ ball at closest approach"))
     if any_obstacle:
         h.append(Patch(fc=COLOURS["obstacle"], ec="0.35", alpha=0.45, label="obstacle"))
     return h
@@ -246,7 +433,8 @@ def _style_legend_handles(single: bool, rows, any_obstacle: bool, stopped: bool)
 
 def _draw_paths(ax, rows, single: bool, three_d: bool) -> None:
     for _name, colour, p, p_d, p_a, res in rows:
-        att_colour = COLOURS["attacker"] if single else colour
+        n = p_a.shape[1]
+        att_colours = [attacker_colour(i, n) if single else colour for i in range(n)]
         att_ls = "-" if single else ":"
         des_colour = COLOURS["desired"] if single else colour
 
@@ -254,31 +442,72 @@ def _draw_paths(ax, rows, single: bool, three_d: bool) -> None:
             return (q[:, 0], q[:, 1], _altitude(q)) if three_d else (q[:, 0], q[:, 1])
 
         ax.plot(*coords(p_d), color=des_colour, ls="--", lw=0.8, alpha=0.9 if single else 0.6, zorder=2)
-        ax.plot(*coords(p_a), color=att_colour, ls=att_ls, lw=1.0 if single else 1.1, zorder=2)
-        ax.plot(*coords(p), color=colour, lw=1.2, zorder=3)
+        for i in range(n):  # gid: which artist is whose path (no effect on the drawing)
+            ax.plot(*coords(p_a[:, i]), color=att_colours[i], ls=att_ls, lw=1.0 if single else 1.1, zorder=2,
+                    gid=f"attacker_path_{i + 1}")
+        ax.plot(*coords(p), color=colour, lw=1.2, zorder=3, gid="vehicle_path")
         end_marker = "s" if res.status == "completed" else "X"
-        for q, c in ((p, colour), (p_a, att_colour)):
+        for q, c in ((p, colour), *((p_a[:, i], att_colours[i]) for i in range(n))):
             start, end = [x[0] for x in coords(q)], [x[-1] for x in coords(q)]
             ax.plot(*[[v] for v in start], ls="", marker="o", mfc="white", mec=c, mew=1.0, ms=4, zorder=4)
             ax.plot(*[[v] for v in end], ls="", marker=end_marker, mfc=c, mec=c, ms=3.5 if end_marker == "s" else 5,
                     zorder=4)
 
 
-def _trajectory_3d(ax, results: Mapping[str, SimulationResult], single: bool, legend: bool) -> None:
+def _draw_balls_3d(ax, balls, n: int) -> None:
+    """Each attacker's ball ``|x - p_a,i| = Omega_a,i`` at its closest approach, with the
+    segment to where the vehicle was then (its length is the closest distance)."""
+    u, v = np.meshgrid(np.linspace(0.0, 2.0 * np.pi, 25), np.linspace(0.0, np.pi, 13))
+    unit = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)])
+    for centre, r, p_then, i in balls:
+        colour = attacker_colour(i, n)
+        X, Y, Z = (centre[:, None, None] + r * unit)
+        ax.plot_surface(X, Y, Z, color=colour, alpha=0.16, linewidth=0, shade=False, antialiased=True,
+                        zorder=1, gid=f"attacker_ball_{i + 1}")
+        th = np.linspace(0.0, 2.0 * np.pi, 49)
+        ax.plot(centre[0] + r * np.cos(th), centre[1] + r * np.sin(th), np.full_like(th, centre[2]),
+                color=colour, lw=0.6, alpha=0.8, zorder=2)
+        ax.plot(*[[a, b] for a, b in zip(p_then, centre)], color=colour, ls=(0, (1.5, 1.0)), lw=0.8, zorder=4)
+        ax.plot([p_then[0]], [p_then[1]], [p_then[2]], ls="", marker="o", ms=2.2, color=COLOURS["vehicle"], zorder=4)
+
+
+def _draw_balls_top(ax: Axes, balls, n: int) -> None:
+    for centre, r, p_then, i in balls:
+        colour = attacker_colour(i, n)
+        circle = Circle((centre[0], centre[1]), r, fc=colour, ec=colour, lw=0.7, alpha=0.18, zorder=1)
+        circle.set_gid(f"attacker_ball_{i + 1}")
+        ax.add_patch(circle)
+        ax.plot([p_then[0], centre[0]], [p_then[1], centre[1]], color=colour, ls=(0, (1.5, 1.0)), lw=0.8, zorder=4)
+        ax.plot([p_then[0]], [p_then[1]], ls="", marker="o", ms=2.2, color=COLOURS["vehicle"], zorder=4)
+
+
+def _balls_of(rows, balls: bool) -> list:
+    """The closest-approach balls to draw (a single run's only)."""
+    if not balls or len(rows) != 1:
+        return []
+    return _closest_approaches(rows[0][-1])
+
+
+def _trajectory_3d(ax, results: Mapping[str, SimulationResult], single: bool, legend: bool,
+                   balls: bool = False) -> None:
     if getattr(ax, "name", "") != "3d":
         raise QuadguardError(
             "plot_trajectory_3d needs a 3D Axes: create it with fig.add_subplot(projection='3d')"
         )
     rows = _path_lines(results, single)
     obstacles = _obstacles([r[-1] for r in rows])
-    limits, clipped = _space_view(rows, obstacles)
+    drawn_balls = _balls_of(rows, balls)
+    limits, clipped = _space_view(rows, obstacles, drawn_balls)
     for ob in obstacles:
         _draw_cylinder_3d(ax, ob, limits[2])
     _draw_paths(ax, rows, single, three_d=True)
+    n = _rows_attackers(rows)
+    _draw_balls_3d(ax, drawn_balls, n)
     pads = [0.03 * (hi - lo) for lo, hi in limits]
     floor = limits[2][0] - pads[2]
     for _, colour, p, _, p_a, _ in rows:  # shadows on the floor make the 3D shape readable
-        for q, c in ((p, colour), (p_a, COLOURS["attacker"] if single else colour)):
+        att = [(p_a[:, i], attacker_colour(i, p_a.shape[1]) if single else colour) for i in range(p_a.shape[1])]
+        for q, c in ((p, colour), *att):
             ax.plot(q[:, 0], q[:, 1], np.full(q.shape[0], floor), color=c, lw=0.6, alpha=0.3, zorder=1)
     ax.set_xlim(limits[0][0] - pads[0], limits[0][1] + pads[0])
     ax.set_ylim(limits[1][0] - pads[1], limits[1][1] + pads[1])
@@ -302,16 +531,19 @@ def _trajectory_3d(ax, results: Mapping[str, SimulationResult], single: bool, le
         ax.set_title("view clipped to the bulk of the paths", fontsize=6.5)
     if legend:
         stopped = any(r[-1].status != "completed" for r in rows)
-        ax.legend(handles=_style_legend_handles(single, rows, bool(obstacles), stopped), loc="upper left",
-                  bbox_to_anchor=(0.0, 1.0))
+        ax.legend(handles=_style_legend_handles(single, rows, bool(obstacles), stopped, bool(drawn_balls)),
+                  loc="upper left", bbox_to_anchor=(0.0, 1.0))
 
 
-def _trajectory_top(ax: Axes, results: Mapping[str, SimulationResult], single: bool, legend: bool) -> None:
+def _trajectory_top(ax: Axes, results: Mapping[str, SimulationResult], single: bool, legend: bool,
+                    balls: bool = False) -> None:
     rows = _path_lines(results, single)
     obstacles = _obstacles([r[-1] for r in rows])
-    limits, clipped = _space_view(rows, obstacles)
+    drawn_balls = _balls_of(rows, balls)
+    limits, clipped = _space_view(rows, obstacles, drawn_balls)
     for ob in obstacles:
         _draw_circle_top(ax, ob)
+    _draw_balls_top(ax, drawn_balls, _rows_attackers(rows))
     _draw_paths(ax, rows, single, three_d=False)
     pads = [0.05 * (hi - lo) for lo, hi in limits[:2]]
     ax.set_xlim(limits[0][0] - pads[0], limits[0][1] + pads[0])
@@ -322,19 +554,30 @@ def _trajectory_top(ax: Axes, results: Mapping[str, SimulationResult], single: b
     ax.set_title("top-down view" + (" (view clipped to the bulk of the paths)" if clipped else ""), fontsize=7)
     if legend:
         stopped = any(r[-1].status != "completed" for r in rows)
-        ax.legend(handles=_style_legend_handles(single, rows, bool(obstacles), stopped), loc="best")
+        ax.legend(handles=_style_legend_handles(single, rows, bool(obstacles), stopped, bool(drawn_balls)), loc="best")
+
+
+def _default_balls(result: SimulationResult, balls: bool | None) -> bool:
+    """The closest-approach balls are drawn by default with several attackers (a single
+    attacker's figure stays the paper's)."""
+    return _n_attackers(result) > 1 if balls is None else bool(balls)
 
 
 @_styled
-def plot_trajectory_3d(result: SimulationResult, ax=None) -> Figure | Axes:
+def plot_trajectory_3d(result: SimulationResult, ax=None, *, balls: bool | None = None) -> Figure | Axes:
     """Fig 5 (left): the quadrotor path ``p``, the desired path ``p_d`` (which moves
     away from the attacker, eq 7) and the attacker path ``p_a`` in 3D, with start
     and end markers and the scenario's obstacles as cylinders. The vertical axis is
     the altitude ``-z`` (the frame is z-down).
 
+    With several attackers every attacker's path is drawn in its own colour, and
+    its ball ``|x - p_a,i| <= Omega_a,i`` at its closest approach, with a dotted
+    segment to where the vehicle was at that time.
+
     Args:
         result: a finished run.
         ax: a 3D Axes (``projection='3d'``) to draw on; a new Figure when ``None``.
+        balls: draw the closest-approach balls (default: with several attackers).
 
     Returns:
         The new Figure, or ``ax``.
@@ -343,53 +586,58 @@ def plot_trajectory_3d(result: SimulationResult, ax=None) -> Figure | Axes:
     if ax is None:
         fig = _new_figure(SINGLE_COLUMN, 3.3)
         ax = fig.add_subplot(projection="3d")
-    _trajectory_3d(ax, {"run": result}, single=True, legend=True)
+    _trajectory_3d(ax, {"run": result}, single=True, legend=True, balls=_default_balls(result, balls))
     return fig if fig is not None else ax
 
 
 @_styled
-def plot_trajectory_top(result: SimulationResult, ax: Axes | None = None) -> Figure | Axes:
+def plot_trajectory_top(result: SimulationResult, ax: Axes | None = None, *, balls: bool | None = None) -> Figure | Axes:
     """Fig 5 (right): the paths of :func:`plot_trajectory_3d` seen from above (x-y
-    plane), with the obstacles as circles.
+    plane), with the obstacles as circles (and, with several attackers, each
+    attacker's ``Omega_a,i`` ball at its closest approach as a circle).
 
     Args:
         result: a finished run.
         ax: Axes to draw on; a new Figure when ``None``.
+        balls: draw the closest-approach balls (default: with several attackers).
 
     Returns:
         The new Figure, or ``ax``.
     """
     ax, fig = _axes_or_new(ax, height=3.0)
-    _trajectory_top(ax, {"run": result}, single=True, legend=True)
+    _trajectory_top(ax, {"run": result}, single=True, legend=True, balls=_default_balls(result, balls))
     return fig if fig is not None else ax
 
 
-def _trajectory_pair(results: Mapping[str, SimulationResult], single: bool) -> Figure:
+def _trajectory_pair(results: Mapping[str, SimulationResult], single: bool, balls: bool = False) -> Figure:
     fig = _new_figure(DOUBLE_COLUMN, 3.3)
     gs = fig.add_gridspec(1, 2, width_ratios=[1.5, 1.0])
     ax3 = fig.add_subplot(gs[0, 0], projection="3d")
     ax2 = fig.add_subplot(gs[0, 1])
-    _trajectory_3d(ax3, results, single, legend=False)
-    _trajectory_top(ax2, results, single, legend=False)
+    _trajectory_3d(ax3, results, single, legend=False, balls=balls)
+    _trajectory_top(ax2, results, single, legend=False, balls=balls)
     stopped = any(r.status != "completed" for r in results.values())
     rows = _path_lines(results, single)
-    handles = _style_legend_handles(single, rows, bool(_obstacles(list(results.values()))), stopped)
+    handles = _style_legend_handles(single, rows, bool(_obstacles(list(results.values()))), stopped,
+                                    bool(_balls_of(rows, balls)))
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8))
     return fig
 
 
 @_styled
-def plot_trajectory(result: SimulationResult) -> Figure:
+def plot_trajectory(result: SimulationResult, *, balls: bool | None = None) -> Figure:
     """Fig 5: :func:`plot_trajectory_3d` and :func:`plot_trajectory_top` side by
-    side (double column), with one legend."""
-    return _trajectory_pair({"run": result}, single=True)
+    side (double column), with one legend; ``balls`` as there (default: the
+    closest-approach balls with several attackers)."""
+    return _trajectory_pair({"run": result}, single=True, balls=_default_balls(result, balls))
 
 
 @_styled
 def plot_trajectory_overlay(results: Mapping[str, SimulationResult]) -> Figure:
     """Fig 5 for a comparison: every controller's path in its own colour (solid),
     its desired path (dashed) and the attacker path of that run (dotted; the
-    attacker reacts to the vehicle, so it differs between runs), in 3D and top-down.
+    attacker reacts to the vehicle, so it differs between runs; with several
+    attackers, every attacker's path, dotted in the run's colour), in 3D and top-down.
 
     Args:
         results: controller name -> run, in legend order.

@@ -84,6 +84,10 @@ COLOURS: Mapping[str, str] = MappingProxyType(
     }
 )
 
+#: Colours of the attackers of one run when it has several (the first is
+#: ``COLOURS["attacker"]``, which a single attacker keeps); none is the vehicle's blue.
+ATTACKER_COLOURS: tuple[str, ...] = ("#E69F00", "#CC79A7", "#009E73", "#56B4E9", "#7F7F7F", "#8C564B")
+
 #: Colours of the runs of a comparison figure, in order.
 RUN_COLOURS: tuple[str, ...] = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#56B4E9", "#E69F00", "#000000")
 
@@ -130,6 +134,20 @@ def to_figure_frame(p: np.ndarray) -> np.ndarray:
     return q
 
 
+def attacker_colour(i: int, n: int) -> str:
+    """The colour of attacker ``i`` (0-based) of ``n``: ``COLOURS["attacker"]`` when alone."""
+    return COLOURS["attacker"] if n == 1 else ATTACKER_COLOURS[i % len(ATTACKER_COLOURS)]
+
+
+def per_attacker(x, vector: bool = False) -> np.ndarray:
+    """A per-attacker signal with its attacker axis: ``(T, N)`` (``vector``: ``(T, N, 3)``).
+    A signal saved before attackers had an axis (``(T,)``, ``(T, 3)``) is one attacker."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim == (2 if vector else 1):
+        x = x[:, None]
+    return x
+
+
 def _styled(fn: Callable) -> Callable:
     """Run ``fn`` under the house style (``rc_context``: nothing global changes)."""
 
@@ -173,6 +191,22 @@ def _signal(result: SimulationResult, name: str) -> np.ndarray:
             f"{np.size(result.t)} saved times; slice t and every signal together"
         )
     return x
+
+
+def _attacker_signal(result: SimulationResult, name: str) -> np.ndarray:
+    """``p_a`` as ``(T, N, 3)``, or ``d_a``, ``Omega_a``, ``margin_safety_i`` as ``(T, N)``."""
+    return per_attacker(_signal(result, name), vector=(name == "p_a"))
+
+
+def _n_attackers(result: SimulationResult) -> int:
+    return int(_attacker_signal(result, "d_a").shape[1])
+
+
+def _safety_margins(result: SimulationResult) -> np.ndarray:
+    """``d_a,i - Omega_a,i(s)``, ``(T, N)`` (computed where a result lacks ``margin_safety_i``)."""
+    if "margin_safety_i" in result.signals:
+        return _attacker_signal(result, "margin_safety_i")
+    return _attacker_signal(result, "d_a") - _attacker_signal(result, "Omega_a")
 
 
 def _times(result: SimulationResult) -> np.ndarray:
@@ -404,6 +438,7 @@ def _finish_time_axes(ax: Axes, result: SimulationResult, series, ylabel: str, *
         ax.legend(loc="best")
 
 __all__ = [
+    "ATTACKER_COLOURS",
     "COLOURS",
     "DOUBLE_COLUMN",
     "DPI",
@@ -411,6 +446,8 @@ __all__ = [
     "RUN_COLOURS",
     "SINGLE_COLUMN",
     "STYLE",
+    "attacker_colour",
+    "per_attacker",
     "stop_reason",
     "to_figure_frame",
 ]

@@ -36,12 +36,22 @@ def plot_margin_histogram(rows, masks, path: Path) -> Path:
 
 
 def plot_worst_runs(results: list[tuple[int, Any]], path: Path) -> Path:
-    """d_a(t) against Omega_a(s(t)) of the worst runs (full re-simulations)."""
+    """d_a(t) against Omega_a(s(t)) of the worst runs (full re-simulations); with several
+    attackers, of each run's worst attacker (the one whose margin d_a,i - Omega_a,i came
+    lowest)."""
+    from quadguard.plots.style import per_attacker
+
     fig, ax = _new_axes((7, 4))
     for k, (run, res) in enumerate(results):
         colour = f"C{k}"
-        ax.plot(res.t, res.signals["d_a"], color=colour, lw=1.5, label=f"run {run}: $d_a$ ({res.status})")
-        ax.plot(res.t, res.signals["Omega_a"], color=colour, lw=1.0, ls="--")
+        d_a, Om = per_attacker(res.signals["d_a"]), per_attacker(res.signals["Omega_a"])
+        i = 0
+        if d_a.shape[1] > 1:
+            margin = np.where(np.isfinite(d_a - Om), d_a - Om, np.inf)
+            i = int(np.argmin(margin.min(axis=0)))
+        who = "$d_a$" if d_a.shape[1] == 1 else f"$d_{{a,{i + 1}}}$ (attacker {i + 1})"
+        ax.plot(res.t, d_a[:, i], color=colour, lw=1.5, label=f"run {run}: {who} ({res.status})")
+        ax.plot(res.t, Om[:, i], color=colour, lw=1.0, ls="--")
     ax.plot([], [], color="k", ls="--", lw=1.0, label=r"$\Omega_a(s)$")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("m")

@@ -12,10 +12,15 @@ figures of ``quadguard run``), and then:
   for a QP filter, how often its QP was infeasible;
 * ``comparison.md`` - the same as a table;
 * ``fig4_safety_comparison.png`` - the Fig. 4 analogue, ``d_a`` against ``Omega_a``
-  for every controller;
+  for every controller (with several attackers one panel per attacker, ``d_a,i``
+  against ``Omega_a,i``, and one of the nearest threat's margin);
 * ``trajectory_overlay.png`` - the paths in 3D and top-down;
 * ``margins_comparison.png`` - every constraint margin of every controller, each
   violation interval shaded and labelled with its depth and duration.
+
+With several attackers the safety margin of the table and the matrix is the nearest
+threat's, ``min_i (d_a,i - Omega_a,i)``; the table adds each attacker's least margin
+and closest approach (the summary's ``attackers``).
 
 A controller given as ``name:variant`` (``composite_barrier:printed``) selects a
 variant. A run that ends early (M_1 printed) is kept up to its end and compared
@@ -272,16 +277,42 @@ def _violation_cell(entry: dict, name: str) -> str:
     return f"{total:.2f} s in {n} interval{'s' if n > 1 else ''}, deepest {depth:.3g} m"
 
 
+def _attacker_rows(n: int) -> list[tuple[str, Any]]:
+    """Rows of each of ``n`` attackers: its least margin and its closest approach."""
+
+    def get(i: int, key: str):
+        def cell(e):
+            attackers = e.get("attackers") or []
+            if i >= len(attackers):
+                return None
+            a = attackers[i]
+            return a[key] if key != "closest" else f"{_fmt(a['min_d_a'])} at {_fmt(a['t_min_d_a'])}"
+
+        return cell
+
+    rows: list[tuple[str, Any]] = []
+    for i in range(n):
+        k = i + 1
+        rows.append((f"attacker {k}: min d_a,{k} - Omega_a,{k} (m)", get(i, "min_safety_margin")))
+        rows.append((f"attacker {k}: closest approach d_a,{k} (m) at t (s)", get(i, "closest")))
+    return rows
+
+
 def comparison_markdown(comparison: Mapping[str, Any]) -> str:
     """``comparison.md``: one column per controller, one row per metric, then each
     violation interval with its depth and duration."""
     labels = comparison["controllers"]
     E = comparison["results"]
+    n = max(len(E[lab].get("attackers") or ()) for lab in labels) if labels else 0
+    several = n > 1
     rows: list[tuple[str, Any]] = [
         ("status", lambda e: e["status"]),
         ("simulated time (s)", lambda e: e["duration_s"]),
-        ("min safety margin d_a - Omega_a (m)", lambda e: e["min_safety_margin"]),
-        ("closest approach d_a (m) at t (s)", lambda e: f"{_fmt(e['min_d_a'])} at {_fmt(e['t_min_d_a'])}"),
+        ("min safety margin, nearest threat min_i d_a,i - Omega_a,i (m)" if several
+         else "min safety margin d_a - Omega_a (m)", lambda e: e["min_safety_margin"]),
+        ("closest approach, nearest threat min_i d_a,i (m) at t (s)" if several
+         else "closest approach d_a (m) at t (s)", lambda e: f"{_fmt(e['min_d_a'])} at {_fmt(e['t_min_d_a'])}"),
+        *(_attacker_rows(n) if several else []),
         ("safety violated (d_a <= Omega_a)", lambda e: _violation_cell(e, "safety")),
         ("min upper margin Omega_H - d_e (m)", lambda e: e["min_upper_margin"]),
         ("upper bound violated (d_e >= Omega_H)", lambda e: _violation_cell(e, "upper")),
@@ -390,7 +421,8 @@ def expand_scenarios(items: Sequence[str]) -> list[str]:
 
 
 def matrix_cell(entry: Mapping[str, Any], hover_thrust: float, F_max: float) -> dict[str, Any]:
-    """One controller on one scenario: completion, the three margins, peak thrust."""
+    """One controller on one scenario: completion, the three margins (the safety margin
+    the nearest threat's, with several attackers), peak thrust."""
     cell = {k: entry.get(k) for k in MATRIX_KEYS}
     cell["completed"] = entry["status"] == "completed"
     cell["hover_thrust"] = hover_thrust

@@ -5,6 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def attacker_rows(attackers: list[dict], fmt) -> list[tuple[str, str]]:
+    """With several attackers (``summary["attackers"]``), two rows each: its least safety
+    margin and its closest approach; none with one attacker (the nearest threat's rows
+    are then that attacker's)."""
+    if len(attackers) < 2:
+        return []
+    rows = []
+    for i, a in enumerate(attackers, start=1):
+        rows.append((f"attacker {i}: min d_a,{i} - Omega_a,{i} (m)", fmt(a["min_safety_margin"])))
+        rows.append((f"attacker {i}: closest approach d_a,{i} (m) at t (s)",
+                     f"{fmt(a['min_d_a'])} at {fmt(a['t_min_d_a'])}"))
+    return rows
+
+
 def print_summary_table(summary: dict, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -26,11 +40,15 @@ def print_summary_table(summary: dict, console=None) -> None:
     def _pair(a, b):
         return f"{fmt(a)} / {fmt(b)}"
 
+    attackers = summary.get("attackers") or []
+    several = len(attackers) > 1
     rows = [
         ("status", summary["status"]),
         ("simulated time (s)", summary["duration_s"]),
         ("all signals finite", summary["finite"]),
-        ("min safety margin d_a - Omega_a (m)", summary["min_safety_margin"]),
+        ("min safety margin, nearest threat min_i d_a,i - Omega_a,i (m)" if several
+         else "min safety margin d_a - Omega_a (m)", summary["min_safety_margin"]),
+        *attacker_rows(attackers, fmt),
         ("min upper margin Omega_H - d_e (m)", summary["min_upper_margin"]),
         ("min lower margin d_e - eps (m)", summary["min_lower_margin"]),
         ("final d_e (m)", summary["final_tracking_error"]),

@@ -265,6 +265,16 @@ def resolve(scenario, path: str, dist: Distribution, scale: bool = False) -> Var
         raise SweepSpecError("empty parameter path; write e.g. attacker.p_a0[0]=uniform(0, 2)")
     if path == "params" or path.startswith("params."):
         return _resolve_param(scenario, path, dist, scale)
+    written = path  # the name the results table keeps
+    if path == "attacker" or path.startswith("attacker.") or path.startswith("attacker["):
+        # the one attacker of a one-attacker scenario: attackers[0]
+        n = len(scenario.attackers)
+        if n != 1:
+            raise SweepSpecError(
+                f"'{path}': this scenario has {n} attackers; name one, attackers[0] .. attackers[{n - 1}] "
+                f"(e.g. attackers[1].{path.partition('.')[2] or 'p_a0[0]'})"
+            )
+        path = "attackers[0]" + path[len("attacker") :]
     segments = path.split(".")
     obj, steps, done = scenario, [], ""
     index: tuple[int, ...] | None = None
@@ -335,7 +345,7 @@ def resolve(scenario, path: str, dist: Distribution, scale: bool = False) -> Var
             f"grid needs a single number but '{path}' selects shape {nominal.shape}; add an index such as [0]"
         )
     return VarySpec(
-        path=path,
+        path=written,
         steps=tuple(steps),
         index=index,
         scale=scale,
