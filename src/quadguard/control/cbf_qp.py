@@ -1,34 +1,49 @@
-"""The CBF-QP safety-filter baseline M_3: a nominal tracking law filtered by a
-high-order control barrier function on the paper's safety constraint.
+"""The CBF-QP safety-filter baseline M_3: a nominal tracking law filtered by
+high-order control barrier functions on every constraint of the paper: one safety row
+per attacker and the two performance rows.
 
-Safety function (eq 8) and its derivatives along the closed loop::
+Constraint functions (eqs 8, 11), with ``d_a,i = |p - p_a,i|`` (N attackers),
+``p_d = p_d(s, d_a)`` and ``d_e = |p - p_d|``::
 
-    h(s, p, p_a) = d_a - Omega_a(s),          d_a = |p - p_a|
-    h'  = e_a^T (pdot - v_a) - Omega_a'(s) sdot
+    h_i     = d_a,i - Omega_a,i(s)          i = 1..N   (safety, eq 8)
+    h_upper = Omega_H(s, d_a) - d_e                    (performance, eq 11)
+    h_lower = d_e - eps                                (performance, eq 11)
+
+in this order (rows ``0..N-1``, ``N``, ``N+1``). Each ``h_j`` depends on time only
+through ``(s, p, p_a)``; along the closed loop::
+
+    h_j'  = dh_j/ds sdot + grad_p h_j . pdot + sum_i grad_{p_a,i} h_j . pdot_a,i
+    h_j'' = (the same differentiated once more, at pddot, sddot, pddot_a,i)
+
+with ``pddot = g e_z - u/m`` (eq 1, z down, ``u = F R e_z``; the unknown ``N_1/m``,
+at most 0.04 m/s^2 in the paper scenario, is left out) and ``sddot = -K_s (sdot -
+v_d(s, d_a))``, which does not depend on ``u``. For the safety row this is::
+
     h'' = e_a^T (pddot - a_a) + (|pdot - v_a|^2 - (e_a^T (pdot - v_a))^2) / d_a
           - Omega_a''(s) sdot^2 - Omega_a'(s) sddot
 
-with ``pddot = g e_z - u/m`` (eq 1, z down, ``u = F R e_z``; the unknown ``N_1/m``,
-at most 0.04 m/s^2 in the paper scenario, is left out). ``h`` has relative degree
-two in the thrust vector ``u``, so the filter uses the high-order CBF (HOCBF, Xiao &
-Belta 2019) with linear class-K functions::
+and for the performance rows it carries the path's and ``Omega_H``'s dependence on
+``d_a`` (so on ``p`` and on every attacker) too. ``h_j'`` and ``h_j''|_{u=0}`` are
+``jax.jvp`` of the vector ``h = (h_1..h_N, h_upper, h_lower)`` along the state (any
+``p_d``, ``Omega_a,i``, ``Omega_H``, no hand derivation), ``grad_p h`` its
+``jax.jacfwd``. Every ``h_j`` has relative degree two in the thrust vector ``u``, so
+each gets the high-order CBF (HOCBF, Xiao & Belta 2019) with the same linear class-K
+gains::
 
-    psi_0 = h,   psi_1 = h' + alpha_1 h,   require  psi_1' + alpha_2 psi_1 >= 0
-    <=>  h'' + (alpha_1 + alpha_2) h' + alpha_1 alpha_2 h >= 0
-    <=>  (grad_p h)^T u <= m (h''|_{u=0} + (alpha_1 + alpha_2) h' + alpha_1 alpha_2 h)  =: b
+    psi_0 = h_j,   psi_1 = h_j' + alpha_1 h_j,   require  psi_1' + alpha_2 psi_1 >= 0
+    <=>  h_j'' + (alpha_1 + alpha_2) h_j' + alpha_1 alpha_2 h_j >= 0
+    <=>  a_j^T u <= b_j,   a_j = grad_p h_j,
+         b_j = m (h_j''|_{u=0} + (alpha_1 + alpha_2) h_j' + alpha_1 alpha_2 h_j)
 
-``h'`` and ``h''|_{u=0}`` are ``jax.jvp`` of ``h`` along the state (any
-``Omega_a``), ``grad_p h = e_a`` is ``jax.grad``.
-
-What the filter measures: the attacker position ``p_a`` only. Its velocity
-``v_a`` and acceleration ``a_a`` are *estimated from positions* by a third-order
-linear observer in the controller state (triple pole at ``-omega_o``)::
+What the filter measures: the attacker positions ``p_a,i`` only. Their velocities
+``v_a,i`` and accelerations ``a_a,i`` are *estimated from positions* by a third-order
+linear observer per attacker in the controller state (triple pole at ``-omega_o``)::
 
     e = p_a - phat_a
     phat_a' = vhat_a + 3 omega_o e,   vhat_a' = ahat_a + 3 omega_o^2 e,   ahat_a' = omega_o^3 e
 
 started at ``phat_a(0) = p_a(0)``, ``vhat_a(0) = ahat_a(0) = 0``. The estimates
-``vhat_a``, ``ahat_a`` stand for ``v_a``, ``a_a`` in ``h'`` and ``h''``.
+``vhat_a,i``, ``ahat_a,i`` stand for ``v_a,i``, ``a_a,i`` in ``h'`` and ``h''``.
 
 Nominal law: the attraction and damping of M_2 (same gains, no repulsion), so the
 two baselines differ only in how they keep away from the attacker::
@@ -37,30 +52,69 @@ two baselines differ only in how they keep away from the attacker::
 
 and the path parameter advances at ``v_d`` as in M_2: ``s'' = -K_s (sdot - v_d(s, d_a))``.
 
-The QP, solved at every control evaluation::
+The QP, solved at every control evaluation (3 variables, ``N + 2`` rows, 6 bounds)::
 
-    u* = argmin |u - u_nom|^2   s.t.   (grad_p h)^T u <= b,   lo <= u <= hi
+    u* = argmin |u - u_nom|^2   s.t.   A u <= b,   lo <= u <= hi
 
 with the thrust bounds as a box inscribed in the ball ``|u| <= F_max`` and a floor
 on the vertical component (the arctan of eq (59) needs ``u_3 > 0``)::
 
     lo = (-F_max/2, -F_max/2, F_min),   hi = (F_max/2, F_max/2, F_max/sqrt 2)
 
-(``|u|^2 <= F_max^2/4 + F_max^2/4 + F_max^2/2``). Projection onto a box intersected
-with one half-space has an exact solution, :func:`project_box_halfspace`:
-``u(lambda) = clip(u_nom - lambda a, lo, hi)`` with the multiplier ``lambda >= 0``
-the root of the piecewise-linear, non-increasing ``a^T u(lambda) = b``, found
-among its (at most six) breakpoints. No iterative solver, so it is exact,
-branch-free, jittable and ``vmap``-able, and M_3 batches like M_1. With only the CBF
-row active it reduces to the familiar closed form ``u_nom - a (a^T u_nom - b)/|a|^2``.
+(``|u|^2 <= F_max^2/4 + F_max^2/4 + F_max^2/2``).
 
-Infeasibility: when even the box point that minimises ``a^T u`` violates the CBF
-row (``min_box a^T u > b``) the QP has no solution. The filter then returns that
-box point - the thrust within bounds that comes closest to the CBF inequality - and
-reports it: signal ``qp_infeasible = 1`` and a positive ``cbf_residual`` (``a^T u - b``);
-``quadguard compare`` counts those samples and their duration.
+The solver: the dual active-set method of Goldfarb & Idnani,
+:func:`quadguard.control.qp.project_halfspaces`, on the ``N + 8`` rows ``A u <= b``,
+``u <= hi``, ``-u <= -lo``. Why this one:
 
-The commanded ``u`` satisfies the CBF inequality; the vehicle produces
+* it is exact: a finite sequence of steps, each an ``n x n`` solve on the active rows,
+  ends at the minimiser to round-off (the tests check the KKT conditions, and that it
+  reproduces the closed form :func:`project_box_halfspace` on one row to ``1e-10`` N),
+  and it leaves ``u_nom`` untouched, bit for bit, when it satisfies every row;
+* it proves infeasibility exactly (a violated row that is a non-positive combination
+  of active ones) and names the rows that conflict;
+* its cost is linear in N: one pass over the rows and a 3 x 3 (4 x 4 for the
+  fallback) solve per step, and about as many steps as rows active at the optimum
+  (at most 11 on the random problems of the tests, 2 or 3 in the paper run);
+* it is a ``lax.while_loop`` of fixed-shape arrays, so it jits and ``vmap``s, and M_3
+  batches like M_1.
+
+The candidates it was weighed against: qpax (a JAX interior-point QP solver; 0.1.4
+installs and jits, but it floors its slacks and multipliers at ``sqrt(eps)`` each
+iteration, which limits a float64 answer to about 1e-8, its elastic mode softens
+every inequality - the thrust box too - and a hand-made elastic problem with one slack
+per row would hand it an ``(N + 5)``-variable system), an interior-point method of
+our own on the same problem (linear in N, but a fixed iteration count reached 1e-9
+at best and failed to converge on about 1 % of random problems without further
+safeguards), and enumerating active sets as :func:`quadguard.control.qp.project_rows`
+does (exact, but ``O((N + 8)^3)`` candidate sets).
+
+Infeasibility: when no ``u`` in the box satisfies every row, the filter returns the box
+point that minimises the worst row violation, measured as a distance in thrust space
+(``(a_j^T u - b_j)/|a_j|``), and among those the one closest to ``u_nom``: the
+generalisation of the one-row fallback (the box point minimising ``a^T u``). It is the
+same solver on ``(u, tau)``, with one slack ``t = tau / sqrt(w)`` shared by every row::
+
+    min 1/2 |u - u_nom|^2 + w/2 t^2   s.t.   (a_j^T u - b_j)/|a_j| <= t,   lo <= u <= hi
+
+(``w = fallback_weight``): ``u`` is then exactly the closest box point whose rows are
+violated by at most ``t``, and ``t`` is the least worst violation wherever the
+minimum is a vertex of that linear programme (the tests compare it with an LP
+solver), else within ``|u - u_nom|^2 / (w t)`` of it. The report, as with one row:
+signal ``qp_infeasible = 1``, a positive ``cbf_residual`` (the largest ``a_j^T u -
+b_j``), and ``qp_rows_violated`` (1 where row ``j`` is violated, rows in the order
+above); ``quadguard compare`` counts those samples and their duration.
+
+Signals: ``h``, ``hdot``, ``psi1`` are those of the nearest threat's safety row
+(the least ``h_i``; ``h`` is the summary's safety margin), ``h_rows``, ``hdot_rows``,
+``psi1_rows`` every row's; ``qp_row_residual`` (``a_j^T u - b_j``), ``qp_lambda_rows``
+(the multipliers, ``u = u_nom - A^T lambda - (box)``), ``qp_rows_active``,
+``qp_rows_violated`` per row; ``qp_lambda`` the largest multiplier, ``qp_active`` 1
+when some row is active and the QP feasible, ``qp_bounds_active`` 1 when a thrust
+bound is active, ``qp_worst_violation`` the fallback's ``t`` (0 when feasible),
+``qp_iterations`` the solver's steps.
+
+The commanded ``u`` satisfies every HOCBF inequality; the vehicle produces
 ``F R(Theta) e_z``, which lags it through the attitude loop (the same extraction
 (57)-(59) and adaptive loop (40)-(43) as M_1), so the guarantee is on the command,
 not on the realised thrust. ``terminates_on_violation = False``: the law stays
@@ -74,7 +128,7 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from quadguard.control.attitude import AttitudeLoop, AttitudeState
 from quadguard.control.base import (
@@ -84,12 +138,14 @@ from quadguard.control.base import (
     start_command_filter,
 )
 from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.control.qp import OPTIMAL, project_halfspaces
 from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.errors import QuadguardError
 from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
 Scalar = Float[Array, ""]
 Vec3 = Float[Array, "3"]
+Rows = Float[Array, " R"]
 
 
 # --- the QP ---------------------------------------------------------------------------
@@ -171,11 +227,111 @@ def project_box_halfspace(u0: Vec3, a: Vec3, b: Scalar, lo: Vec3, hi: Vec3) -> Q
     )
 
 
+class ThrustQPSolution(NamedTuple):
+    """Solution of ``min |u - u0|^2  s.t.  A u <= b,  lo <= u <= hi`` (:func:`solve_thrust_qp`).
+
+    Attributes:
+        u: the minimiser; when infeasible, the fallback of the module docstring (the
+            box point minimising the worst row violation, closest to ``u0``).
+        lam: the rows' multipliers (``u = u0 - A^T lam - lam_upper + lam_lower``).
+        lam_upper, lam_lower: the multipliers of ``u <= hi`` and ``u >= lo``.
+        residual: ``A u - b``; ``<= 0`` (to round-off) on every row when feasible.
+        active: the rows with a positive multiplier.
+        bounds_active: at least one box bound has a positive multiplier.
+        infeasible: no ``u`` in the box satisfies every row.
+        violated: the rows ``u`` violates (all false when feasible).
+        worst: the fallback's worst violation ``t`` (a distance in ``u``, N); 0 when feasible.
+        iterations: the solver's steps (the hard QP's, plus the fallback's).
+    """
+
+    u: Vec3
+    lam: Rows
+    lam_upper: Vec3
+    lam_lower: Vec3
+    residual: Rows
+    active: Bool[Array, " R"]
+    bounds_active: Bool[Array, ""]
+    infeasible: Bool[Array, ""]
+    violated: Bool[Array, " R"]
+    worst: Scalar
+    iterations: Int[Array, ""]
+
+
+def solve_thrust_qp(
+    u0: Vec3, A: Float[Array, "R 3"], b: Rows, lo: Vec3, hi: Vec3, fallback_weight: float = 1e6
+) -> ThrustQPSolution:
+    """The filter's QP with every row and the thrust box, exactly (module docstring).
+
+    The hard QP by :func:`~quadguard.control.qp.project_halfspaces`; where it has no
+    solution (or, never met, the solver stalls), the least-worst-violation fallback
+    on ``(u, tau)``, ``tau = sqrt(fallback_weight) t``. Requires ``lo <= hi``.
+
+    Args:
+        u0: the nominal input.
+        A, b: the rows ``A u <= b``, ``(R, 3)`` and ``(R,)``.
+        lo, hi: the box.
+        fallback_weight: ``w`` of the fallback (the price of a violation against a
+            change of ``u``, both in N).
+
+    Returns:
+        A :class:`ThrustQPSolution`.
+    """
+    u0, A, b, lo, hi = (jnp.asarray(x, dtype=jnp.float64) for x in (u0, A, b, lo, hi))
+    R = A.shape[0]
+    eye = jnp.eye(3)
+    G = jnp.concatenate([A, eye, -eye])
+    h = jnp.concatenate([b, hi, -lo])
+    hard = project_halfspaces(u0, G, h)
+    feasible = hard.status == OPTIMAL
+
+    # the fallback: one slack t = tau c shared by the rows, each row scaled to unit |a_j|
+    c = 1.0 / jnp.sqrt(jnp.asarray(fallback_weight, dtype=jnp.float64))
+    norms = jnp.linalg.norm(A, axis=1)
+    unit = jnp.where(norms > 0.0, norms, 1.0)
+    G4 = jnp.concatenate(
+        [
+            jnp.concatenate([A / unit[:, None], -c * jnp.ones((R, 1))], axis=1),
+            jnp.concatenate([eye, jnp.zeros((3, 1))], axis=1),
+            jnp.concatenate([-eye, jnp.zeros((3, 1))], axis=1),
+        ]
+    )
+    h4 = jnp.concatenate([b / unit, hi, -lo])
+
+    def fallback(_):
+        sol = project_halfspaces(jnp.concatenate([u0, jnp.zeros(1)]), G4, h4)
+        lam = jnp.concatenate([sol.multipliers[:R] / unit, sol.multipliers[R:]])  # per row of G
+        return sol.x[:3], sol.x[3] * c, lam, sol.iterations
+
+    def skip(_):
+        return u0, jnp.asarray(0.0), jnp.zeros(R + 6), jnp.asarray(0, dtype=jnp.int32)
+
+    u_f, t, lam_f, it_f = jax.lax.cond(feasible, skip, fallback, None)
+    u = jnp.where(feasible, hard.x, u_f)
+    lam = jnp.where(feasible, hard.multipliers, lam_f)
+    u = jnp.clip(u, lo, hi)  # the solver meets the bounds to round-off; the command meets them exactly
+    residual = A @ u - b
+    infeasible = ~feasible
+    scale = jnp.abs(b) + norms * jnp.linalg.norm(u)
+    return ThrustQPSolution(
+        u=u,
+        lam=lam[:R],
+        lam_upper=lam[R : R + 3],
+        lam_lower=lam[R + 3 :],
+        residual=residual,
+        active=lam[:R] > 0.0,
+        bounds_active=jnp.any(lam[R:] > 0.0),
+        infeasible=infeasible,
+        violated=infeasible & (residual > 1e-12 * scale),
+        worst=jnp.where(feasible, 0.0, jnp.maximum(t, 0.0)),
+        iterations=hard.iterations + it_f,
+    )
+
+
 # --- the controller ---------------------------------------------------------------------
 
 
 class CBFQPState(eqx.Module):
-    """Controller state: path parameter, attacker observer, attitude loop."""
+    """Controller state: path parameter, attacker observers, attitude loop."""
 
     s: Scalar
     sdot: Scalar
@@ -185,14 +341,22 @@ class CBFQPState(eqx.Module):
     attitude: AttitudeState
 
 
-class CBFConstraint(NamedTuple):
-    """The HOCBF row ``a^T u <= b`` and the barrier values it came from."""
+class CBFRows(NamedTuple):
+    """The HOCBF rows ``A u <= b`` (safety of attackers 1..N, upper, lower) and the
+    barrier values they came from."""
 
-    a: Vec3
-    b: Scalar
-    h: Scalar
-    hdot: Scalar
-    psi1: Scalar
+    A: Float[Array, "R 3"]
+    b: Rows
+    h: Rows
+    hdot: Rows
+    psi1: Rows
+
+
+def _norm(x: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    """``|x|`` along the last axis, with derivatives 0 (not NaN) at ``x = 0``."""
+    sq = jnp.sum(x * x, axis=-1)
+    pos = sq > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 class CBFQP(AbstractController):
@@ -200,10 +364,11 @@ class CBFQP(AbstractController):
 
     Attributes:
         k_p, k_d: nominal PD gains (M_2's kappa_1 = 0.4, kappa_2 = 1).
-        alpha_1, alpha_2: the linear class-K gains of the HOCBF, 1/s.
+        alpha_1, alpha_2: the linear class-K gains of the HOCBF, 1/s (every row).
         thrust_to_weight: ``F_max / (m g)``.
         min_thrust_ratio: ``F_min / (m g)``, the floor on ``u_3``.
-        observer_bandwidth: ``omega_o`` of the attacker observer, rad/s.
+        observer_bandwidth: ``omega_o`` of the attacker observers, rad/s.
+        fallback_weight: ``w`` of the infeasible case's fallback (module docstring).
         attitude: the attitude loop (the same default as M_1).
     """
 
@@ -214,6 +379,7 @@ class CBFQP(AbstractController):
     thrust_to_weight: float = eqx.field(static=True, default=2.5)
     min_thrust_ratio: float = eqx.field(static=True, default=0.1)
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
+    fallback_weight: float = eqx.field(static=True, default=1e6)
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)  # M_1's default loop (D2, D3, D5)
 
     name: ClassVar[str] = "cbf_qp"
@@ -221,7 +387,7 @@ class CBFQP(AbstractController):
 
     def __check_init__(self):
         example = "CBFQP(alpha_1=1.0, alpha_2=1.0, thrust_to_weight=2.5, min_thrust_ratio=0.1)"
-        for field in ("k_p", "k_d", "alpha_1", "alpha_2", "thrust_to_weight", "observer_bandwidth"):
+        for field in ("k_p", "k_d", "alpha_1", "alpha_2", "thrust_to_weight", "observer_bandwidth", "fallback_weight"):
             if not getattr(self, field) > 0:
                 raise QuadguardError(f"CBFQP.{field} must be positive; got {getattr(self, field)} ({example})")
         if not 0 < self.min_thrust_ratio < self.thrust_to_weight / 2**0.5:
@@ -252,7 +418,18 @@ class CBFQP(AbstractController):
         a_nom = -self.k_p * (p - p_d) - self.k_d * (v - dpd_ds * sdot)
         return knowledge.m * (knowledge.g * E_Z - a_nom)
 
-    def constraint(
+    @staticmethod
+    def barriers(knowledge: Knowledge, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Rows:
+        """``h = (h_1, ..., h_N, h_upper, h_lower)`` at ``(s, p, p_a)`` (module docstring)."""
+        mission = knowledge.mission
+        n = p_a.shape[0]
+        d_a = _norm(p - p_a)
+        d_e = _norm(p - mission.path(s, d_a))
+        return jnp.concatenate(
+            [d_a - mission.bounds_a(s, n), jnp.stack([mission.bound_H(s, d_a) - d_e, d_e - mission.eps])]
+        )
+
+    def rows(
         self,
         knowledge: Knowledge,
         s: Scalar,
@@ -260,17 +437,15 @@ class CBFQP(AbstractController):
         sddot: Scalar,
         p: Vec3,
         v: Vec3,
-        p_a: Vec3,
-        v_a: Vec3,
-        a_a: Vec3,
-        i: int = 0,
-        n: int = 1,
-    ) -> CBFConstraint:
-        """The HOCBF inequality of attacker ``i`` of ``n`` as ``a^T u <= b`` (module docstring)."""
-        mission, m, g = knowledge.mission, knowledge.m, knowledge.g
+        p_a: Float[Array, "N 3"],
+        v_a: Float[Array, "N 3"],
+        a_a: Float[Array, "N 3"],
+    ) -> CBFRows:
+        """Every HOCBF inequality as ``A u <= b`` (module docstring): ``N + 2`` rows."""
+        m, g = knowledge.m, knowledge.g
 
         def h_fn(s_, p_, pa_):
-            return jnp.linalg.norm(p_ - pa_) - mission.bounds_a(s_, n)[i]
+            return self.barriers(knowledge, s_, p_, pa_)
 
         def hdot_fn(s_, p_, pa_, sd_, v_, va_):
             return jax.jvp(h_fn, (s_, p_, pa_), (sd_, v_, va_))[1]
@@ -279,10 +454,10 @@ class CBFQP(AbstractController):
         hdot = hdot_fn(s, p, p_a, sdot, v, v_a)
         acc0 = g * E_Z  # pddot with u = 0
         _, hddot0 = jax.jvp(hdot_fn, (s, p, p_a, sdot, v, v_a), (sdot, v, v_a, sddot, acc0, a_a))
-        grad_p = jax.grad(h_fn, argnums=1)(s, p, p_a)
+        A = jax.jacfwd(h_fn, argnums=1)(s, p, p_a)  # (N + 2, 3): grad_p h_j; pddot = g e_z - u/m
         a1, a2 = self.alpha_1, self.alpha_2
         b = m * (hddot0 + (a1 + a2) * hdot + a1 * a2 * h)
-        return CBFConstraint(a=grad_p, b=b, h=h, hdot=hdot, psi1=hdot + a1 * h)
+        return CBFRows(A=A, b=b, h=h, hdot=hdot, psi1=hdot + a1 * h)
 
     # --- interface ----------------------------------------------------------------
 
@@ -311,22 +486,18 @@ class CBFQP(AbstractController):
         v_d = mission.speed(s, jnp.linalg.norm(p - p_a, axis=-1))
         sddot = -design.position.K_s * (sdot - v_d)
 
-        # attacker observer (velocity and acceleration from positions)
+        # attacker observers (velocity and acceleration from positions), one per attacker
         obs_dot = AttackerObserver(self.observer_bandwidth)(
             p_a, ObserverState(p_a_hat=state.p_a_hat, v_a_hat=state.v_a_hat, a_a_hat=state.a_a_hat)
         )
 
         u_nom = self.nominal(knowledge, s, sdot, p, v, p_a)
         n = p_a.shape[0]
-        rows = [
-            self.constraint(knowledge, s, sdot, sddot, p, v, p_a[i], state.v_a_hat[i], state.a_a_hat[i], i, n)
-            for i in range(n)
-        ]
-        nearest = jnp.argmin(jnp.stack([r.h for r in rows]))  # the nearest threat's row
-        row = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs)[nearest], *rows)
+        rows = self.rows(knowledge, s, sdot, sddot, p, v, p_a, state.v_a_hat, state.a_a_hat)
         lo, hi = self.thrust_box(knowledge.m, knowledge.g)
-        qp = project_box_halfspace(u_nom, row.a, row.b, lo, hi)
+        qp = solve_thrust_qp(u_nom, rows.A, rows.b, lo, hi, self.fallback_weight)
         u = qp.u
+        nearest = jnp.argmin(rows.h[:n])  # the nearest threat's safety row
 
         att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
         state_dot = CBFQPState(
@@ -341,14 +512,23 @@ class CBFQP(AbstractController):
         signals = {
             "u_nom": u_nom,
             "filter_change": jnp.linalg.norm(u - u_nom),
-            "h": row.h,
-            "hdot": row.hdot,
-            "psi1": row.psi1,
-            "cbf_residual": qp.residual,
-            "qp_lambda": qp.lam,
-            "qp_active": as_float(qp.cbf_active),
+            "h": rows.h[nearest],
+            "hdot": rows.hdot[nearest],
+            "psi1": rows.psi1[nearest],
+            "h_rows": rows.h,
+            "hdot_rows": rows.hdot,
+            "psi1_rows": rows.psi1,
+            "cbf_residual": jnp.max(qp.residual),
+            "qp_row_residual": qp.residual,
+            "qp_lambda": jnp.max(qp.lam),
+            "qp_lambda_rows": qp.lam,
+            "qp_active": as_float(jnp.any(qp.active) & ~qp.infeasible),
+            "qp_rows_active": as_float(qp.active),
             "qp_bounds_active": as_float(qp.bounds_active),
             "qp_infeasible": as_float(qp.infeasible),
+            "qp_rows_violated": as_float(qp.violated),
+            "qp_worst_violation": qp.worst,
+            "qp_iterations": as_float(qp.iterations),
             "v_a_hat": state.v_a_hat,
             "a_a_hat": state.a_a_hat,
             **att.signals,

@@ -14,6 +14,22 @@ nearest to the KKT conditions, so rounding never leaves it without an answer. ``
 gives the derivative of the active branch, which is what a backstepping design needs
 from its stabilising function. m is static and small (the number of barriers), so the
 enumeration is a fixed, branch-free, ``vmap``-able computation with no iteration.
+
+Many hard rows in a few dimensions (the CBF-QP filter: one row per attacker, two
+performance rows and a box) are :func:`project_halfspaces`: the dual active-set
+method of Goldfarb & Idnani (1983) for ``min 1/2 |x - x0|^2  s.t.  G x <= h``. It
+starts at the unconstrained minimiser ``x0`` and repeatedly takes the most violated
+row ``p``; it moves ``x`` along the part ``z`` of ``g_p`` orthogonal to the active
+rows, and the active multipliers along ``-r`` (``g_p = N^T r + z``), until either
+row ``p`` holds (it joins the active set) or an active multiplier reaches zero (that
+row leaves). Every step raises the dual objective, so the method ends after finitely
+many steps with the exact minimiser (to round-off; the active set never holds more
+than ``n`` independent rows, so each step is an ``n x n`` solve and one pass over the
+rows), or with a certificate of infeasibility: ``g_p = N^T r`` with ``r <= 0``, the
+violated row is a non-positive combination of active ones, and ``p`` with the active
+rows is a set of rows no ``x`` satisfies together. It is a ``lax.while_loop`` (about
+one step per row active at the optimum), jittable and ``vmap``-able, not reverse-mode
+differentiable.
 """
 
 from __future__ import annotations
@@ -21,8 +37,9 @@ from __future__ import annotations
 import itertools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 Vec = Float[Array, " n"]
 
@@ -70,3 +87,119 @@ def project_rows(
         best_x, best_lam, best_v = jnp.where(better, x, best_x), jnp.where(better, lam, best_lam), jnp.minimum(v, best_v)
     lam = jnp.maximum(best_lam, 0.0)
     return RowsSolution(x=best_x, multipliers=lam, slack=lam * inv_w, active=lam > 0.0)
+
+
+# --- many hard rows: the dual active-set method ---------------------------------------
+
+#: :attr:`HalfspacesSolution.status` values
+OPTIMAL, INFEASIBLE, STALLED = 1, 2, 3
+_RUNNING = 0
+
+
+class HalfspacesSolution(NamedTuple):
+    """Result of :func:`project_halfspaces`.
+
+    Attributes:
+        x: the minimiser when ``status == OPTIMAL``; otherwise the last iterate (no
+            meaning of its own: the caller chooses a fallback).
+        multipliers: ``lambda_i >= 0`` of each row of ``G`` (``x = x0 - G^T lambda``
+            at the optimum), zero on inactive rows.
+        status: :data:`OPTIMAL`, :data:`INFEASIBLE` (no ``x`` satisfies every row) or
+            :data:`STALLED` (``max_iter`` steps without an answer; not met in the tests).
+        conflict: with ``INFEASIBLE``, the rows that cannot hold together (the
+            violated row and the active rows that exclude it); else all false.
+        iterations: the steps taken.
+    """
+
+    x: Vec
+    multipliers: Float[Array, " m"]
+    status: Int[Array, ""]
+    conflict: Bool[Array, " m"]
+    iterations: Int[Array, ""]
+
+
+def project_halfspaces(
+    x0: Vec, G: Float[Array, "m n"], h: Float[Array, " m"], *, max_iter: int | None = None, rtol: float = 1e-12
+) -> HalfspacesSolution:
+    """Solve ``min 1/2 |x - x0|^2  s.t.  G x <= h`` exactly by the dual active-set method
+    (module docstring).
+
+    Rows are scaled to unit length internally, so that a violation is a distance and
+    ``rtol`` relative: row ``i`` counts as violated when ``(g_i^T x - h_i)/|g_i|``
+    exceeds ``rtol (|h_i|/|g_i| + |x|)``. A zero row ``0 <= h_i`` holds or, for
+    ``h_i < 0``, is infeasible by itself. A row that is a combination of the active
+    ones to within ``1e-7`` of its length (``|z| <= 1e-7 |g_p|``) is treated as
+    dependent on them.
+
+    Args:
+        x0: the point to project, ``(n,)``; ``n`` is small (each step solves ``n x n``).
+        G, h: the rows ``G x <= h``, ``(m, n)`` and ``(m,)``.
+        max_iter: the most steps (default ``4 (m + n)``; one step adds or drops a row).
+        rtol: the relative tolerance of a violation.
+
+    Returns:
+        A :class:`HalfspacesSolution`.
+    """
+    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    G = jnp.asarray(G, dtype=jnp.float64)
+    h = jnp.asarray(h, dtype=jnp.float64)
+    m, n = G.shape
+    max_iter = 4 * (m + n) if max_iter is None else max_iter
+    norms = jnp.linalg.norm(G, axis=1)
+    nonzero = norms > 0.0
+    scale = jnp.where(nonzero, norms, 1.0)
+    Gn = G / scale[:, None]
+    hn = h / scale
+
+    def body(c):
+        x, act, mask, lam, p, lam_p, adding, status, it = c
+        running = status == _RUNNING
+        in_active = jnp.zeros(m, bool).at[act].max(mask)
+        tol = rtol * (jnp.abs(hn) + jnp.linalg.norm(x))
+        # choose: the most violated row not in the active set
+        excess = jnp.where(in_active, -jnp.inf, Gn @ x - hn - tol)
+        p_new = jnp.argmax(excess).astype(jnp.int32)
+        choose = running & ~adding
+        optimal = choose & (excess[p_new] <= 0.0)  # a NaN row is not: it ends as infeasible
+        p = jnp.where(choose, p_new, p)
+        lam_p = jnp.where(choose, 0.0, lam_p)
+        # step: g_p = N^T r + z, z orthogonal to the active rows N
+        g_p = Gn[p]
+        N = Gn[act] * mask[:, None]
+        K = (N @ N.T) * (mask[:, None] & mask[None, :]) + jnp.diag(jnp.where(mask, 0.0, 1.0))
+        r = jnp.linalg.solve(K, N @ g_p) * mask
+        z = g_p - N.T @ r
+        zz = z @ z
+        independent = zz > 1e-14 * (g_p @ g_p)
+        blocking = mask & (r > 0.0)
+        ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1.0), jnp.inf)
+        k = jnp.argmin(ratio)
+        t_drop = ratio[k]  # the step at which active multiplier k reaches zero
+        t_full = jnp.where(independent, (g_p @ x - hn[p]) / jnp.where(independent, zz, 1.0), jnp.inf)  # row p holds
+        t = jnp.minimum(t_drop, t_full)
+        infeasible = ~jnp.isfinite(t)  # z = 0 and r <= 0: p conflicts with the active rows
+        full = t_full <= t_drop
+        step = running & ~optimal & ~infeasible
+        ts = jnp.where(step, t, 0.0)
+        x = x - jnp.where(independent, ts, 0.0) * z
+        lam = jnp.where(mask, jnp.maximum(lam - ts * r, 0.0), 0.0)
+        lam_p = lam_p + ts
+        free = jnp.argmin(mask)  # a free slot exists whenever row p is independent of the active rows
+        joins = step & full
+        leaves = step & ~full
+        act = jnp.where(joins, act.at[free].set(p), act)
+        lam = jnp.where(joins, lam.at[free].set(lam_p), jnp.where(leaves, lam.at[k].set(0.0), lam))
+        mask = jnp.where(joins, mask.at[free].set(True), jnp.where(leaves, mask.at[k].set(False), mask))
+        adding = jnp.where(running, leaves, adding)
+        status = jnp.where(running & optimal, OPTIMAL, jnp.where(running & ~optimal & infeasible, INFEASIBLE, status))
+        it = it + running.astype(jnp.int32)
+        status = jnp.where((status == _RUNNING) & (it >= max_iter), STALLED, status)
+        return x, act, mask, lam, p, lam_p, adding, status, it
+
+    i32 = lambda v: jnp.asarray(v, dtype=jnp.int32)  # noqa: E731
+    start = (x0, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), jnp.zeros(n), i32(0), jnp.asarray(0.0), jnp.asarray(False), i32(_RUNNING), i32(0))
+    x, act, mask, lam, p, _, _, status, it = jax.lax.while_loop(lambda c: c[7] == _RUNNING, body, start)
+    multipliers = jnp.zeros(m).at[act].add(jnp.where(mask, lam, 0.0)) / scale
+    infeasible = status == INFEASIBLE
+    conflict = jnp.zeros(m, bool).at[act].max(mask & infeasible).at[p].max(infeasible)
+    return HalfspacesSolution(x=x, multipliers=jnp.where(nonzero, multipliers, 0.0), status=status, conflict=conflict, iterations=it)

@@ -143,7 +143,7 @@ def plot_safety(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
             r"distance $d_\mathrm{a}$ (m)",
         )
         return fig if fig is not None else ax
-    ax, fig = _axes_or_new(ax, height=2.8)
+    ax, fig = _axes_or_new(ax, height=3.0)
     common = _common_bound(Om)
     series = []
     for i in range(n):
@@ -161,7 +161,10 @@ def plot_safety(result: SimulationResult, ax: Axes | None = None) -> Figure | Ax
     series.append((t, margin, COLOURS["vehicle"], "nearest-threat margin", "m"))
     ax.axhline(0.0, color="0.3", lw=0.5, zorder=1)
     _finish_time_axes(ax, result, series, r"distance $d_{\mathrm{a},i}$, margin (m)", legend=False)
-    ax.legend(loc="best", ncol=2, columnspacing=1.0)
+    if fig is not None:  # below the axes: N + 2 curves leave no room inside
+        fig.legend(handles=ax.get_legend_handles_labels()[0], loc="outside lower center", ncol=2, columnspacing=1.0)
+    else:
+        ax.legend(loc="best", ncol=2, columnspacing=1.0)
     return fig if fig is not None else ax
 
 
@@ -462,7 +465,7 @@ def _draw_balls_3d(ax, balls, n: int) -> None:
     for centre, r, p_then, i in balls:
         colour = attacker_colour(i, n)
         X, Y, Z = (centre[:, None, None] + r * unit)
-        ax.plot_surface(X, Y, Z, color=colour, alpha=0.16, linewidth=0, shade=False, antialiased=True,
+        ax.plot_surface(X, Y, Z, color=colour, alpha=0.2, linewidth=0, shade=False, antialiased=True,
                         zorder=1, gid=f"attacker_ball_{i + 1}")
         th = np.linspace(0.0, 2.0 * np.pi, 49)
         ax.plot(centre[0] + r * np.cos(th), centre[1] + r * np.sin(th), np.full_like(th, centre[2]),

@@ -46,7 +46,7 @@ def print_summary_table(summary: dict, console=None) -> None:
         ("status", summary["status"]),
         ("simulated time (s)", summary["duration_s"]),
         ("all signals finite", summary["finite"]),
-        ("min safety margin, nearest threat min_i d_a,i - Omega_a,i (m)" if several
+        ("min safety margin, nearest threat (m)" if several
          else "min safety margin d_a - Omega_a (m)", summary["min_safety_margin"]),
         *attacker_rows(attackers, fmt),
         ("min upper margin Omega_H - d_e (m)", summary["min_upper_margin"]),
