@@ -42,9 +42,15 @@ def test_gif_fallback_and_speed(short_run, tmp_path):
 def test_run_dir_round_trip_and_bad_input(short_run, tmp_path):
     io.write_trajectory_csv(tmp_path / "trajectory.csv", short_run)
     io.write_json(tmp_path / "summary.json", {"scenario": "paper"})
+    header = (tmp_path / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert header == [c for c, _, _ in io.CSV_COLUMNS]  # one attacker: x_a, ..., d_a, Omega_a as ever
     name, t, S = io.read_trajectory_csv(tmp_path)
     assert name == "paper" and t.size == short_run.t.size
     np.testing.assert_allclose(S["p"], short_run.signals["p"], rtol=1e-9, atol=1e-12)
+    # read back with the attacker axis of a SimulationResult: (T, 1, 3) and (T, 1)
+    assert S["p_a"].shape == (t.size, 1, 3) and S["d_a"].shape == S["Omega_a"].shape == (t.size, 1)
+    np.testing.assert_allclose(S["p_a"], short_run.signals["p_a"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(S["Omega_a"], short_run.signals["Omega_a"], rtol=1e-9)
     out = animate_run_dir(tmp_path, tmp_path / "again.gif", fps=2)
     assert out.exists()
     with pytest.raises(QuadguardError, match="holds no trajectory.csv"):

@@ -194,6 +194,24 @@ def test_comparison_figures(result):
         plots.plot_safety_comparison({})
 
 
+def test_one_attacker_is_drawn_as_in_the_paper(result):
+    """The signals carry an attacker axis ((T, 1, 3), (T, 1)); a single attacker still
+    gets one path in the attacker colour, no closest-approach ball, the paper's labels."""
+    assert np.shape(result.signals["p_a"]) == (result.t.size, 1, 3)
+    fig = plots.plot_trajectory(result)
+    for ax in fig.axes:
+        paths = [ln for ln in ax.get_lines() if (ln.get_gid() or "").startswith("attacker_path_")]
+        assert len(paths) == 1 and paths[0].get_color() == plots.COLOURS["attacker"]
+        assert not [a for a in (*ax.collections, *ax.patches) if (a.get_gid() or "").startswith("attacker_ball")]
+        np.testing.assert_allclose(paths[0].get_xydata()[:, 1] if ax.name != "3d" else paths[0].get_data_3d()[1],
+                                   np.asarray(result.signals["p_a"])[:, 0, 1])
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert r"attacker $p_\mathrm{a}$" in labels and not any("ball" in s for s in labels)
+    ax = plots.plot_safety(result).axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [r"$d_\mathrm{a}$", r"$\Omega_\mathrm{a}(s)$"]
+    np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), np.asarray(result.signals["d_a"])[:, 0])
+
+
 def test_drawing_on_given_axes(result):
     fig = Figure(figsize=(7, 2.5))
     ax_a, ax_b = fig.subplots(1, 2)

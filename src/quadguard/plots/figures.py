@@ -21,7 +21,12 @@ Conventions shared by every figure:
   off-scale samples marked by arrow heads on the axis edge and the peak stated in
   the legend;
 * the frame is z-down (eq 1: gravity is ``+g e_z``), so trajectories are drawn
-  against the altitude ``-z``.
+  against the altitude ``-z``;
+* with several attackers (``p_a`` ``(T, N, 3)``, ``d_a`` and ``Omega_a`` ``(T, N)``) each
+  attacker has its own colour (:data:`~quadguard.plots.style.ATTACKER_COLOURS`) and is
+  labelled "attacker i"; the safety margin that is shaded is the nearest threat's
+  (``margin_safety``, ``min_i d_a,i - Omega_a,i``). A run with one attacker draws
+  exactly the paper's figures.
 
 :func:`plot_run` writes them all as PNGs with stable names.
 """
@@ -623,7 +628,9 @@ def _trajectory_pair(results: Mapping[str, SimulationResult], single: bool, ball
     rows = _path_lines(results, single)
     handles = _style_legend_handles(single, rows, bool(_obstacles(list(results.values()))), stopped,
                                     bool(_balls_of(rows, balls)))
-    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8))
+    # a run's several attackers, each with a label, make one row too wide: two rows then
+    ncol = -(-len(handles) // 2) if single and _rows_attackers(rows) > 1 else min(len(handles), 8)
+    fig.legend(handles=handles, loc="outside lower center", ncol=ncol)
     return fig
 
 
