@@ -126,6 +126,7 @@ class PotentialField(AbstractController):
         """``(a_des, a_att, a_rep)``: the total, the attraction + damping part, the
         repulsion (summed over the attackers, one point obstacle each)."""
         mission = knowledge.mission
+        p_a = jnp.reshape(p_a, (-1, 3))  # one attacker may come as a 3-vector
         d_a = jnp.linalg.norm(p - p_a, axis=-1)
         p_d = mission.path(s, d_a)
         dpd_ds = jax.jacfwd(mission.path, argnums=0)(s, d_a)
@@ -155,6 +156,7 @@ class PotentialField(AbstractController):
         mission, design = knowledge.mission, knowledge.design
         m, g = knowledge.m, knowledge.g
         s, sdot = state.s, state.sdot
+        p_a = jnp.reshape(p_a, (-1, 3))
         v_d = mission.speed(s, jnp.linalg.norm(plant.p - p_a, axis=-1))
 
         a_des, a_att, a_rep = self.desired_acceleration(knowledge, s, sdot, plant.p, plant.v, p_a)

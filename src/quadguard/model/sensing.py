@@ -47,14 +47,15 @@ class Sensing(eqx.Module):
         """The noisy measurement taken at sample ``k`` (before any delay); ``p_a`` holds
         one attacker position per row, each with its own draw."""
         key = jax.random.fold_in(jax.random.PRNGKey(self.seed), k)
-        n = jax.random.normal(key, (4 + p_a.shape[0], 3), dtype=jnp.float64)
+        n_att = p_a.size // 3  # (N, 3), or a single attacker's 3-vector
+        n = jax.random.normal(key, (4 + n_att, 3), dtype=jnp.float64)
         measured = PlantState(
             p=plant.p + self.sigma_p * n[0],
             v=plant.v + self.sigma_v * n[1],
             Theta=plant.Theta + self.sigma_Theta * n[2],
             omega=plant.omega + self.sigma_omega * n[3],
         )
-        return measured, p_a + self.sigma_p_a * n[4:]
+        return measured, p_a + self.sigma_p_a * n[4:].reshape(p_a.shape)
 
 
 class DelayLine(eqx.Module):
