@@ -185,6 +185,10 @@ def test_thrust_qp_meets_the_kkt_conditions_or_reports_infeasibility(R):
         if ref is None:
             n_infeasible += 1
             assert float(np.max(sol.residual)) > 0.0 and np.any(np.asarray(sol.violated))
+            # the certificate: the rows (and bounds) it names have no common point in the box
+            rows = np.asarray(sol.conflict)
+            assert np.any(rows)
+            assert _enumerate(u0, A[rows], b[rows], BOX_LO, BOX_HI) is None
             continue
         n_feasible += 1
         lam, lam_hi, lam_lo = (np.asarray(x) for x in (sol.lam, sol.lam_upper, sol.lam_lower))
@@ -274,6 +278,8 @@ def test_constructed_infeasible_case_names_the_rows():
     sol = _solve(np.array([2.0, -1.0, 39.0]), A, b, BOX_LO, BOX_HI)
     assert bool(sol.infeasible)
     np.testing.assert_array_equal(np.asarray(sol.violated), [True, True, False])
+    np.testing.assert_array_equal(np.asarray(sol.conflict), [True, True, False])
+    assert not bool(sol.bounds_conflict)
     np.testing.assert_allclose(np.asarray(sol.u), [2.0, -1.0, 35.0], atol=1e-9)
     assert float(sol.worst) == pytest.approx(15.0, rel=1e-9)
     assert float(np.max(sol.residual)) == pytest.approx(15.0, rel=1e-9)
@@ -287,6 +293,7 @@ def test_constructed_infeasible_case_names_the_rows():
     sol = _solve(np.array([0.0, 0.0, 40.0]), A[:1], np.array([-100.0]), BOX_LO, BOX_HI)
     assert bool(sol.infeasible) and float(sol.u[2]) == pytest.approx(BOX_HI[2])
     assert float(sol.residual[0]) == pytest.approx(100.0 - BOX_HI[2])
+    assert bool(sol.conflict[0]) and bool(sol.bounds_conflict)  # the row against u_3 <= hi_3
 
 
 def test_project_halfspaces_batches_and_jits_like_one_call():
@@ -508,6 +515,7 @@ def test_controller_reports_infeasibility(paper):
     assert float(out.signals["cbf_residual"]) > 0.0
     violated = np.asarray(out.signals["qp_rows_violated"])
     assert violated.shape == (3,) and violated[0] == 1.0
+    assert out.signals["qp_rows_conflict"].shape == (3,) and float(np.max(out.signals["qp_rows_conflict"])) == 1.0
     lo, hi = ctrl.thrust_box(paper.plant.m, paper.plant.g)
     # the fallback: the least worst violation of the rows over the box (scipy's LP)
     kn = paper.knowledge

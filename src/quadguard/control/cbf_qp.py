@@ -69,25 +69,29 @@ The solver: the dual active-set method of Goldfarb & Idnani,
 
 * it is exact: a finite sequence of steps, each an ``n x n`` solve on the active rows,
   ends at the minimiser to round-off (the tests check the KKT conditions, and that it
-  reproduces the closed form :func:`project_box_halfspace` on one row to ``1e-10`` N),
+  reproduces the closed form :func:`project_box_halfspace` on one row to round-off),
   and it leaves ``u_nom`` untouched, bit for bit, when it satisfies every row;
 * it proves infeasibility exactly (a violated row that is a non-positive combination
   of active ones) and names the rows that conflict;
 * its cost is linear in N: one pass over the rows and a 3 x 3 (4 x 4 for the
-  fallback) solve per step, and about as many steps as rows active at the optimum
-  (at most 11 on the random problems of the tests, 2 or 3 in the paper run);
+  fallback) solve per step, and about one step per row active at the optimum (at most
+  8 on random problems of 1 to 7 rows, at most 6 in the paper run, 15 with the
+  fallback);
 * it is a ``lax.while_loop`` of fixed-shape arrays, so it jits and ``vmap``s, and M_3
-  batches like M_1.
+  batches like M_1. (Call it under ``jax.jit``: outside one, each call traces anew.)
 
-The candidates it was weighed against: qpax (a JAX interior-point QP solver; 0.1.4
-installs and jits, but it floors its slacks and multipliers at ``sqrt(eps)`` each
-iteration, which limits a float64 answer to about 1e-8, its elastic mode softens
-every inequality - the thrust box too - and a hand-made elastic problem with one slack
-per row would hand it an ``(N + 5)``-variable system), an interior-point method of
-our own on the same problem (linear in N, but a fixed iteration count reached 1e-9
-at best and failed to converge on about 1 % of random problems without further
-safeguards), and enumerating active sets as :func:`quadguard.control.qp.project_rows`
-does (exact, but ``O((N + 8)^3)`` candidate sets).
+The candidates it was weighed against. qpax 0.1.4 (a JAX primal-dual interior-point
+QP solver) installs and jits and ``vmap``s in float64, and after 20 iterations its
+answer matched this one to 8e-13 N on 400 random four-row problems; but in float64
+its convergence test never fired at tolerances of 1e-9 or below (so it always runs
+``max_iter`` iterations: a batch took 6 to 8 times as long as this solver), it
+certifies nothing when the rows conflict (on ``u_3 >= 50``, ``u_3 <= 20`` it returned
+an unconverged point outside the thrust box), and its elastic mode softens every
+inequality, the thrust box too. A Mehrotra interior-point method of our own (linear
+in N) reached only about 1e-9 N in 40 iterations and stalled, oscillating, on about
+one random problem in a thousand.
+Enumerating active sets as :func:`quadguard.control.qp.project_rows` does is exact
+but grows as ``(N + 8)^3``.
 
 Infeasibility: when no ``u`` in the box satisfies every row, the filter returns the box
 point that minimises the worst row violation, measured as a distance in thrust space
@@ -98,23 +102,34 @@ same solver on ``(u, tau)``, with one slack ``t = tau / sqrt(w)`` shared by ever
     min 1/2 |u - u_nom|^2 + w/2 t^2   s.t.   (a_j^T u - b_j)/|a_j| <= t,   lo <= u <= hi
 
 (``w = fallback_weight``): ``u`` is then exactly the closest box point whose rows are
-violated by at most ``t``, and ``t`` is the least worst violation wherever the
-minimum is a vertex of that linear programme (the tests compare it with an LP
-solver), else within ``|u - u_nom|^2 / (w t)`` of it. The report, as with one row:
+violated by at most ``t``, and ``t`` is the least worst violation ``t*`` wherever that
+linear programme's minimum is a vertex with room to spare (the tests compare it with
+an LP solver), and never more than ``t* + |u* - u_nom|^2 / (2 w t*)`` (``u*`` the exact
+fallback). The report, as with one row:
 signal ``qp_infeasible = 1``, a positive ``cbf_residual`` (the largest ``a_j^T u -
 b_j``), and ``qp_rows_violated`` (1 where row ``j`` is violated, rows in the order
-above); ``quadguard compare`` counts those samples and their duration.
+above); ``qp_rows_conflict`` names the rows the solver found to exclude each other
+(``qp_bounds_conflict`` 1 when a thrust bound is among them); ``quadguard compare``
+counts the infeasible samples and their duration.
 
 Signals: ``h``, ``hdot``, ``psi1`` are those of the nearest threat's safety row
 (the least ``h_i``; ``h`` is the summary's safety margin), ``h_rows``, ``hdot_rows``,
 ``psi1_rows`` every row's; ``qp_row_residual`` (``a_j^T u - b_j``), ``qp_lambda_rows``
-(the multipliers, ``u = u_nom - A^T lambda - (box)``), ``qp_rows_active``,
+(the multipliers, ``u = u_nom - A^T lambda - (box)``; in the fallback those of its
+problem, of order ``w t``), ``qp_rows_active``,
 ``qp_rows_violated`` per row; ``qp_lambda`` the largest multiplier, ``qp_active`` 1
 when some row is active and the QP feasible, ``qp_bounds_active`` 1 when a thrust
 bound is active, ``qp_worst_violation`` the fallback's ``t`` (0 when feasible),
 ``qp_iterations`` the solver's steps.
 
-The commanded ``u`` satisfies every HOCBF inequality; the vehicle produces
+On the paper scenario with ``alpha_1 = alpha_2 = 1``, as the attacker closes in the
+tube ``eps < d_e < Omega_H`` narrows faster than those rates let ``h_upper`` and
+``h_lower`` fall: both rows bind from 7.07 s, their multipliers grow past 1,000 N by
+7.71 s, and from 7.72 s no thrust in the box meets the upper row together with the
+safety row (from 7.86 s, the upper row alone). With ``alpha_1 = alpha_2 = 2`` every
+row is feasible on every sample of the 20 s run.
+
+The commanded ``u`` satisfies every HOCBF inequality (when feasible); the vehicle produces
 ``F R(Theta) e_z``, which lags it through the attitude loop (the same extraction
 (57)-(59) and adaptive loop (40)-(43) as M_1), so the guarantee is on the command,
 not on the realised thrust. ``terminates_on_violation = False``: the law stays
@@ -173,7 +188,9 @@ class QPSolution(NamedTuple):
 
 
 def project_box_halfspace(u0: Vec3, a: Vec3, b: Scalar, lo: Vec3, hi: Vec3) -> QPSolution:
-    """Exact Euclidean projection of ``u0`` onto ``{u : a^T u <= b, lo <= u <= hi}``.
+    """Exact Euclidean projection of ``u0`` onto ``{u : a^T u <= b, lo <= u <= hi}``: the
+    one-row case in closed form (the filter was this before it had a row per
+    constraint; kept as the reference :func:`solve_thrust_qp` must reproduce).
 
     KKT: ``u = clip(u0 - lam a, lo, hi)`` with ``lam >= 0`` and ``lam (a^T u - b) = 0``.
     ``phi(lam) = a^T clip(u0 - lam a, lo, hi)`` is continuous, piecewise linear and
@@ -240,6 +257,10 @@ class ThrustQPSolution(NamedTuple):
         bounds_active: at least one box bound has a positive multiplier.
         infeasible: no ``u`` in the box satisfies every row.
         violated: the rows ``u`` violates (all false when feasible).
+        conflict: when infeasible, the rows the solver found cannot hold together (with
+            ``bounds_conflict``, the box bounds among them): a violated row that is a
+            non-positive combination of the others; all false when feasible.
+        bounds_conflict: some thrust bound is part of that conflict.
         worst: the fallback's worst violation ``t`` (a distance in ``u``, N); 0 when feasible.
         iterations: the solver's steps (the hard QP's, plus the fallback's).
     """
@@ -253,6 +274,8 @@ class ThrustQPSolution(NamedTuple):
     bounds_active: Bool[Array, ""]
     infeasible: Bool[Array, ""]
     violated: Bool[Array, " R"]
+    conflict: Bool[Array, " R"]
+    bounds_conflict: Bool[Array, ""]
     worst: Scalar
     iterations: Int[Array, ""]
 
@@ -322,6 +345,8 @@ def solve_thrust_qp(
         bounds_active=jnp.any(lam[R:] > 0.0),
         infeasible=infeasible,
         violated=infeasible & (residual > 1e-12 * scale),
+        conflict=hard.conflict[:R],
+        bounds_conflict=jnp.any(hard.conflict[R:]),
         worst=jnp.where(feasible, 0.0, jnp.maximum(t, 0.0)),
         iterations=hard.iterations + it_f,
     )
@@ -527,6 +552,8 @@ class CBFQP(AbstractController):
             "qp_bounds_active": as_float(qp.bounds_active),
             "qp_infeasible": as_float(qp.infeasible),
             "qp_rows_violated": as_float(qp.violated),
+            "qp_rows_conflict": as_float(qp.conflict),
+            "qp_bounds_conflict": as_float(qp.bounds_conflict),
             "qp_worst_violation": qp.worst,
             "qp_iterations": as_float(qp.iterations),
             "v_a_hat": state.v_a_hat,
