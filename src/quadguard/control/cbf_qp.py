@@ -126,8 +126,14 @@ On the paper scenario with ``alpha_1 = alpha_2 = 1``, as the attacker closes in 
 tube ``eps < d_e < Omega_H`` narrows faster than those rates let ``h_upper`` and
 ``h_lower`` fall: both rows bind from 7.07 s, their multipliers grow past 1,000 N by
 7.71 s, and from 7.72 s no thrust in the box meets the upper row together with the
-safety row (from 7.86 s, the upper row alone). With ``alpha_1 = alpha_2 = 2`` every
-row is feasible on every sample of the 20 s run.
+safety row (from 7.86 s, the upper row alone); the box-corner thrust of the fallback
+then drives the attitude loop's rhohat_J from 0.54 to 475 and the run stalls at 8.29 s
+(the step budget). With ``alpha_1 = alpha_2 = 2`` every row is feasible on every sample
+of the 20 s run (largest residual 7e-15 N) and the run completes in 1,983 steps, with
+margins 1.148 / -0.0073 / 0.115 m (the 7 mm upper violation, 14.8-17.9 s, is the
+realised thrust lagging the command through the attitude loop, not the QP). So the
+defaults are 2 /s: 1 /s was chosen when M_3 guarded the safety row alone, and a filter
+that guards the performance tube must let its rows fall as fast as the tube narrows.
 
 The commanded ``u`` satisfies every HOCBF inequality (when feasible); the vehicle produces
 ``F R(Theta) e_z``, which lags it through the attitude loop (the same extraction
@@ -399,8 +405,8 @@ class CBFQP(AbstractController):
 
     k_p: float = eqx.field(static=True, default=0.4)
     k_d: float = eqx.field(static=True, default=1.0)
-    alpha_1: float = eqx.field(static=True, default=1.0)
-    alpha_2: float = eqx.field(static=True, default=1.0)
+    alpha_1: float = eqx.field(static=True, default=2.0)  # 1/s; 1 lets the tube outrun the rows (docstring)
+    alpha_2: float = eqx.field(static=True, default=2.0)
     thrust_to_weight: float = eqx.field(static=True, default=2.5)
     min_thrust_ratio: float = eqx.field(static=True, default=0.1)
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
