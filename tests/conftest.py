@@ -4,6 +4,14 @@ matplotlib."""
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The suite gets a persistent compilation cache of its own, never the user's
+# ~/.cache/quadguard/jax: twice this session a suite run sharing that cache (700
+# entries, written by other runs meanwhile) died with a segmentation fault inside
+# JAX's cache write (compilation_cache.put_executable_and_time).
+if "QUADGUARD_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["QUADGUARD_CACHE_DIR"] = tempfile.mkdtemp(prefix="quadguard-test-cache-")
 
 import jax  # noqa: E402
 
