@@ -134,6 +134,30 @@ def bench_compile(tmp: Path, env: dict, duration: float, tag: str = "") -> dict:
     return res
 
 
+def rhs_eval_us(sc, ctrl, n_eval: int) -> float:
+    """One closed-loop right-hand side evaluation, in us, timed inside a compiled loop
+    (no dispatch overhead): an explicit-Euler chain, each evaluation depending on the
+    previous one, so XLA can neither hoist nor skip any of them."""
+    import equinox as eqx
+    import jax
+
+    from quadguard.simulate import closed_loop_vector_field, initial_state
+
+    @eqx.filter_jit
+    def many(y):
+        def body(k, y):
+            dy = closed_loop_vector_field(k * 1e-5, y, (sc, ctrl))
+            return jax.tree_util.tree_map(lambda a, b: a + 1e-5 * b, y, dy)
+
+        return jax.lax.fori_loop(0, n_eval, body, y)
+
+    y0 = initial_state(sc, ctrl)
+    jax.block_until_ready(many(y0))
+    t = time.perf_counter()
+    jax.block_until_ready(many(y0))
+    return (time.perf_counter() - t) / n_eval * 1e6
+
+
 def bench_profile(duration: float, repeats: int = 3) -> dict:
     """In-process: compile split, repeated paper runs, the cost of one RHS evaluation."""
     import equinox as eqx
@@ -141,7 +165,7 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
 
     from quadguard import scenarios
     from quadguard.control import CompositeBarrier
-    from quadguard.simulate import closed_loop_vector_field, initial_state, solve
+    from quadguard.simulate import solve
 
     sc, ctrl = scenarios.paper(duration=duration), CompositeBarrier()
     fn = eqx.filter_jit(solve)
@@ -157,24 +181,7 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
         walls.append(time.perf_counter() - t)
     steps, acc, rej = int(raw.num_steps), int(raw.num_accepted_steps), int(raw.num_rejected_steps)
 
-    # one RHS evaluation, timed inside a compiled loop (no dispatch overhead)
-    y0 = initial_state(sc, ctrl)
-    n_eval = 2000
-
-    @eqx.filter_jit
-    def many(y):
-        # an explicit-Euler chain: each evaluation depends on the previous one, so XLA
-        # can neither hoist nor skip any of them
-        def body(k, y):
-            dy = closed_loop_vector_field(k * 1e-5, y, (sc, ctrl))
-            return jax.tree_util.tree_map(lambda a, b: a + 1e-5 * b, y, dy)
-
-        return jax.lax.fori_loop(0, n_eval, body, y)
-
-    jax.block_until_ready(many(y0))
-    t = time.perf_counter()
-    jax.block_until_ready(many(y0))
-    rhs_us = (time.perf_counter() - t) / n_eval * 1e6
+    rhs_us = rhs_eval_us(sc, ctrl, n_eval=2000)
     # Tsit5 has 7 stages with first-same-as-last: 6 new evaluations per step
     evals = 6 * steps
     best = min(walls)
@@ -197,17 +204,14 @@ def bench_profile(duration: float, repeats: int = 3) -> dict:
 def bench_rhs_by_attackers(counts=(1, 2, 4, 8), n_eval: int = 1000) -> dict:
     """The closed loop's right-hand side for the paper scenario with N attackers (copies
     of the paper's attacker, their starts spread round the first one's), in us per
-    evaluation, for the default (D7: one safety row each in an exact QP) and for the
-    composite condition (weighted)."""
+    evaluation, for the default (D7: one safety row for the attackers' summed barrier)
+    and for the composite condition (weighted)."""
     import dataclasses
 
-    import equinox as eqx
-    import jax
     import jax.numpy as jnp
 
     from quadguard import scenarios
     from quadguard.control import make_controller
-    from quadguard.simulate import closed_loop_vector_field, initial_state
 
     base = scenarios.paper()
     a0 = base.attackers[0]
@@ -219,20 +223,7 @@ def bench_rhs_by_attackers(counts=(1, 2, 4, 8), n_eval: int = 1000) -> dict:
             angles = 2 * jnp.pi * jnp.arange(n) / n
             starts = [a0.p_a0 + (jnp.array([jnp.cos(a), jnp.sin(a), 0.0]) - jnp.array([1.0, 0.0, 0.0])) for a in angles]
             sc = dataclasses.replace(base, attackers=tuple(dataclasses.replace(a0, p_a0=q) for q in starts))
-            y0 = initial_state(sc, ctrl)
-
-            @eqx.filter_jit
-            def many(y, sc=sc, ctrl=ctrl):
-                def body(k, y):
-                    dy = closed_loop_vector_field(k * 1e-5, y, (sc, ctrl))
-                    return jax.tree_util.tree_map(lambda a, b: a + 1e-5 * b, y, dy)
-
-                return jax.lax.fori_loop(0, n_eval, body, y)
-
-            jax.block_until_ready(many(y0))
-            t = time.perf_counter()
-            jax.block_until_ready(many(y0))
-            out[variant][n] = (time.perf_counter() - t) / n_eval * 1e6
+            out[variant][n] = rhs_eval_us(sc, ctrl, n_eval)
     return out
 
 
