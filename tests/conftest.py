@@ -4,14 +4,12 @@ matplotlib."""
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# The suite gets a persistent compilation cache of its own, never the user's
-# ~/.cache/quadguard/jax: twice this session a suite run sharing that cache (700
-# entries, written by other runs meanwhile) died with a segmentation fault inside
-# JAX's cache write (compilation_cache.put_executable_and_time).
-if "QUADGUARD_CACHE_DIR" not in os.environ:
-    import tempfile
-
-    os.environ["QUADGUARD_CACHE_DIR"] = tempfile.mkdtemp(prefix="quadguard-test-cache-")
+# The suite runs without JAX's persistent compilation cache (QUADGUARD_CACHE_DIR=off,
+# unless the caller names one): in one long pytest process, jaxlib 0.10.2 died with a
+# segmentation fault inside the cache write (compilation_cache.put_executable_and_time),
+# on the user's cache and, in CI, on a fresh temporary one. Subprocess tests that check
+# the cache name their own folder.
+os.environ.setdefault("QUADGUARD_CACHE_DIR", "off")
 
 import jax  # noqa: E402
 

@@ -218,6 +218,9 @@ def test_thrust_qp_leaves_a_feasible_nominal_input_bit_for_bit():
 
 @settings(max_examples=150, deadline=None)
 @given(u0=_vec, a=_vec, b=st.floats(-150.0, 150.0), width=st.floats(1.0, 60.0))
+# found by the CI run: a row within 1.2e-7 of the span of two box faces, infeasible over
+# the box; the normal equations (condition number squared, 1e14) called it feasible
+@example(u0=(0.0, 0.0, 2.0), a=(0.25, 1.192092896e-07, 1.0), b=0.0, width=1.0)
 def test_one_row_agrees_with_the_closed_form(u0, a, b, width):
     """With one row the QP is project_box_halfspace's: the same minimiser when feasible,
     the same fallback (the box point minimising a^T u, closest to u0) when not."""
@@ -650,3 +653,22 @@ def test_two_attacker_closed_loop_guards_every_row(paper):
     assert np.max(S["ctrl_cbf_residual"][feasible], initial=-np.inf) < 1e-9
     s = summary(r)
     assert s["min_safety_margin"] > 0.0 and s["min_upper_margin"] > 0.0 and s["min_lower_margin"] > 0.0
+
+
+def test_nearly_dependent_rows_still_certify_infeasibility():
+    """A row 1.2e-7 away from the span of two box faces, which no box point satisfies:
+    the solver's step along that 1e-7 direction throws x 1.5e7 out, and the next box face
+    is a combination of the active rows with non-positive coefficients, the certificate."""
+    a = np.array([0.25, 1.192092896e-07, 1.0])
+    G = np.concatenate([a[None, :], np.eye(3), -np.eye(3)])
+    h = np.array([0.0, 1.0, 1.0, 3.0, 1.0, 1.0, -2.0])
+    sol = project_halfspaces(np.array([0.0, 0.0, 2.0]), G, h)
+    assert int(sol.status) == INFEASIBLE
+    conflict = np.asarray(sol.conflict)
+    assert conflict[0] and conflict.sum() >= 2  # the row and the faces that exclude it
+    # and the same row relaxed so that the box corner meets it is solved, on the box
+    h[0] = 1.75
+    sol = project_halfspaces(np.array([0.0, 0.0, 2.0]), G, h)
+    assert int(sol.status) == OPTIMAL
+    x = np.asarray(sol.x)
+    assert np.all(G @ x <= h + 1e-9) and np.all(np.isfinite(np.asarray(sol.multipliers)))

@@ -48,21 +48,15 @@ def test_example_is_valid_and_feasible(path, capsys):
 @pytest.fixture(scope="module")
 def cli_runs(tmp_path_factory):
     """``quadguard run --scenario FILE`` once per example (on demand), by file stem."""
-    cache = tmp_path_factory.mktemp("jax-cache")
     out_root = tmp_path_factory.mktemp("runs")
     done: dict[str, tuple[int, Path]] = {}
 
     def run(path: Path) -> tuple[int, Path]:
         if path.stem not in done:
-            mp = pytest.MonkeyPatch()
-            mp.setenv("QUADGUARD_CACHE_DIR", str(cache))
-            try:
-                out = out_root / path.stem
-                rc = cli.main(
-                    ["run", "--scenario", str(path), "--duration", str(HORIZON), "--out", str(out), "--no-figures"]
-                )
-            finally:
-                mp.undo()
+            out = out_root / path.stem
+            rc = cli.main(
+                ["run", "--scenario", str(path), "--duration", str(HORIZON), "--out", str(out), "--no-figures"]
+            )
             done[path.stem] = (rc, out)
         return done[path.stem]
 

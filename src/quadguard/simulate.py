@@ -586,8 +586,14 @@ def simulate(
 
 def enable_compilation_cache() -> None:
     """JAX's persistent compilation cache, so a second run in a fresh process skips
-    most of the compile. Location: ``$QUADGUARD_CACHE_DIR`` or ``~/.cache/quadguard/jax``."""
+    most of the compile. Location: ``$QUADGUARD_CACHE_DIR`` or ``~/.cache/quadguard/jax``;
+    ``QUADGUARD_CACHE_DIR=off`` leaves it off (every process compiles afresh). The test
+    suite runs with it off: in one long process that compiles some hundred closed loops,
+    jaxlib 0.10.2 twice died with a segmentation fault inside the cache write
+    (``compilation_cache.put_executable_and_time``), with a fresh cache folder too."""
     cache = os.environ.get("QUADGUARD_CACHE_DIR") or str(Path.home() / ".cache" / "quadguard" / "jax")
+    if cache.strip().lower() in {"off", "none", "0"}:
+        return
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -126,7 +126,7 @@ def project_halfspaces(
 
     Rows are scaled to unit length internally, so that a violation is a distance and
     ``rtol`` relative: row ``i`` counts as violated when ``(g_i^T x - h_i)/|g_i|``
-    exceeds ``rtol (|h_i|/|g_i| + |x|)``. A zero row ``0 <= h_i`` holds or, for
+    exceeds ``rtol (|h_i|/|g_i| + |x0|)``. A zero row ``0 <= h_i`` holds or, for
     ``h_i < 0``, is infeasible by itself. A row that is a combination of the active
     ones to within ``1e-7`` of its length (``|z| <= 1e-7 |g_p|``) is treated as
     dependent on them.
@@ -150,12 +150,16 @@ def project_halfspaces(
     scale = jnp.where(nonzero, norms, 1.0)
     Gn = G / scale[:, None]
     hn = h / scale
+    # the violation tolerance is relative to the problem (|h_i|, |x0|), never to the
+    # iterate: near a dependent row a step can throw x far out (z small, t = e/|z|^2
+    # large), and a tolerance growing with |x| would then call every row satisfied
+    x0_norm = jnp.linalg.norm(x0)
 
     def body(c):
         x, act, mask, lam, p, lam_p, adding, status, it = c
         running = status == _RUNNING
         in_active = jnp.zeros(m, bool).at[act].max(mask)
-        tol = rtol * (jnp.abs(hn) + jnp.linalg.norm(x))
+        tol = rtol * (jnp.abs(hn) + x0_norm)
         # choose: the most violated row not in the active set
         excess = jnp.where(in_active, -jnp.inf, Gn @ x - hn - tol)
         p_new = jnp.argmax(excess).astype(jnp.int32)
@@ -166,11 +170,15 @@ def project_halfspaces(
         # step: g_p = N^T r + z, z orthogonal to the active rows N
         g_p = Gn[p]
         N = Gn[act] * mask[:, None]
-        K = (N @ N.T) * (mask[:, None] & mask[None, :]) + jnp.diag(jnp.where(mask, 0.0, 1.0))
-        r = jnp.linalg.solve(K, N @ g_p) * mask
+        # by least squares on N^T (an SVD), not the normal equations N N^T r = N g_p:
+        # active rows that are nearly dependent square their condition number there,
+        # and the sign of r (which rows block, whether p conflicts) is what matters
+        r = jnp.linalg.lstsq(N.T, g_p)[0] * mask
         z = g_p - N.T @ r
         zz = z @ z
-        independent = zz > 1e-14 * (g_p @ g_p)
+        # n active rows span R^n: any further row depends on them, whatever round-off
+        # leaves in z
+        independent = (zz > 1e-14 * (g_p @ g_p)) & (jnp.sum(mask) < n)
         blocking = mask & (r > 0.0)
         ratio = jnp.where(blocking, lam / jnp.where(blocking, r, 1.0), jnp.inf)
         k = jnp.argmin(ratio)
