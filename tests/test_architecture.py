@@ -18,7 +18,7 @@ LAYERS = [
     ("quadguard.model",),
     ("quadguard.scenario",),
     ("quadguard.control",),
-    ("quadguard.simulate", "quadguard.metrics", "quadguard.io"),
+    ("quadguard.simulate", "quadguard.cosimulate", "quadguard.metrics", "quadguard.io"),
     ("quadguard.plots",),
     ("quadguard.study",),
     ("quadguard.cli",),

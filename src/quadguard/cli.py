@@ -34,7 +34,14 @@ def _cmd_run(args) -> int:
     scenario = load(args.scenario, duration=args.duration, rate_hz=args.rate_hz)
     controller = make_controller(args.controller, args.variant, args.observer_bandwidth)
     _, summ = run_and_write(
-        scenario, controller, Path(args.out), figures=not args.no_figures, animate=args.animate, html=args.html
+        scenario,
+        controller,
+        Path(args.out),
+        figures=not args.no_figures,
+        animate=args.animate,
+        html=args.html,
+        plant=args.plant,
+        aero=not args.no_aero,
     )
     return 0 if summ["status"] == "completed" else 1
 
@@ -57,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="simulate one scenario with one controller")
     add_scenario_options(run)
     add_controller_options(run)
+    run.add_argument(
+        "--plant",
+        choices=("quadguard", "rotorpy"),
+        default="quadguard",
+        help="the vehicle: quadguard's rigid body (default) or RotorPy's multirotor (needs quadguard[rotorpy] and a rate)",
+    )
+    run.add_argument("--no-aero", action="store_true", help="with --plant rotorpy: RotorPy's aerodynamics off")
     run.add_argument("--out", default="results/paper", help="output folder")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.add_argument("--animate", action="store_true", help="also write DIR/flight.mp4, the 3-D flight (bundled ffmpeg)")

@@ -113,11 +113,22 @@ def print_summary_table(summary: dict, console=None) -> None:
 
 
 def run_and_write(
-    scenario, controller, out: Path, *, figures: bool = True, quiet: bool = False, animate: bool = False, html: bool = False
+    scenario,
+    controller,
+    out: Path,
+    *,
+    figures: bool = True,
+    quiet: bool = False,
+    animate: bool = False,
+    html: bool = False,
+    plant: str = "quadguard",
+    aero: bool = True,
 ):
     """Simulate, write summary.json, trajectory.csv and figures into ``out``; with
     ``animate`` also ``flight.mp4`` (:mod:`quadguard.plots.animation`), with ``html``
-    ``flight.html`` (:mod:`quadguard.plots.html`, needs plotly).
+    ``flight.html`` (:mod:`quadguard.plots.html`, needs plotly). ``plant="rotorpy"``
+    flies the controller on RotorPy's multirotor (:mod:`quadguard.cosimulate`), with
+    its aerodynamics when ``aero``.
 
     Whatever was computed is written even when the run ends early.
     """
@@ -126,10 +137,19 @@ def run_and_write(
 
         require_plotly()
     from quadguard import io, metrics
-    from quadguard.simulate import simulate
 
-    result = simulate(scenario, controller)
+    if plant == "rotorpy":
+        from quadguard.cosimulate import simulate_rotorpy
+        from quadguard.model.rotorpy_plant import require_rotorpy
+
+        require_rotorpy()
+        result = simulate_rotorpy(scenario, controller, aero=aero)
+    else:
+        from quadguard.simulate import simulate
+
+        result = simulate(scenario, controller)
     summ = metrics.summary(result)
+    summ["plant"] = {"model": plant, **({"aerodynamics": aero} if plant == "rotorpy" else {})}
     out.mkdir(parents=True, exist_ok=True)
     io.write_trajectory_csv(out / "trajectory.csv", result)
     if figures:

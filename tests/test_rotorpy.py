@@ -1,0 +1,153 @@
+"""RotorPy as the plant: the frame conversion, the vehicle it builds, and the
+cross-check against quadguard's own rigid body (issue 10, item 5)."""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("rotorpy")
+
+from quadguard import cli  # noqa: E402
+from quadguard.control import CompositeBarrier  # noqa: E402
+from quadguard.cosimulate import simulate_rotorpy, with_rotorpy_rotors  # noqa: E402
+from quadguard.errors import QuadguardError  # noqa: E402
+from quadguard.model import rotorpy_plant as rp  # noqa: E402
+from quadguard.model.rotors import Rotors  # noqa: E402
+from quadguard.model.rigid_body import PlantState, plant_vector_field, rotation  # noqa: E402
+from quadguard.scenario import load  # noqa: E402
+from quadguard.simulate import simulate  # noqa: E402
+
+PAPER_VEHICLE = "examples/paper-vehicle.toml"
+
+
+def _quiet(sc):
+    """The paper vehicle without wind and sensing noise."""
+    sc = eqx.tree_at(lambda s: s.wind, sc, None)
+    return eqx.tree_at(lambda s: s.sensing, sc, None)
+
+
+@pytest.fixture(scope="module")
+def vehicle_scenario():
+    return _quiet(load(PAPER_VEHICLE, duration=0.5))
+
+
+def test_frames_round_trip():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        p, v, om = rng.normal(size=(3, 3))
+        Theta = rng.uniform([-1.2, -1.2, -3.0], [1.2, 1.2, 3.0])
+        back = rp.from_rotorpy(rp.to_rotorpy(p, v, Theta, om))
+        for a, b in zip((p, v, Theta, om), back):
+            np.testing.assert_allclose(b, a, atol=1e-12)
+        # and RotorPy's rotation is the paper's conjugated by C
+        R_r = rp.C @ rp.rotation_zyx(Theta) @ rp.C
+        np.testing.assert_allclose(rp.rotation_zyx(Theta), np.asarray(rotation(jnp.asarray(Theta))), atol=1e-14)
+        assert np.isclose(np.linalg.det(R_r), 1.0)
+
+
+def test_rotorpy_allocation_is_quadguards(vehicle_scenario):
+    """RotorPy's own allocation of a (thrust, moment) command, in its frame, gives
+    quadguard's rotor thrusts, rotor by rotor, for both layouts."""
+    for layout in ("x", "+"):
+        r = vehicle_scenario.plant.rotors  # layout is a static field: a new Rotors
+        new = Rotors(layout=layout, arm=r.arm, k_tau=r.k_tau, time_constant=r.time_constant, T_max=r.T_max)
+        sc = eqx.tree_at(lambda s: s.plant.rotors, vehicle_scenario, new)
+        vehicle, params = rp.make_vehicle(sc.plant, aero=False)
+        rotors = sc.plant.rotors
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            F = rng.uniform(10.0, 60.0)
+            tau = rng.normal(scale=[1.0, 1.0, 0.2])
+            cmd = rp.wrench_to_rotorpy(F, tau)
+            theirs = vehicle.TM_to_f @ np.concatenate([[cmd["cmd_thrust"]], cmd["cmd_moment"]])
+            ours = np.asarray(rotors.allocate(jnp.asarray(F), jnp.asarray(tau)))
+            np.testing.assert_allclose(theirs, ours, rtol=1e-12, atol=1e-12)
+        assert np.isclose(params["k_eta"] * params["rotor_speed_max"] ** 2, float(rotors.T_max))
+
+
+def test_hover_is_an_equilibrium_of_the_rotorpy_vehicle(vehicle_scenario):
+    plant = vehicle_scenario.plant
+    vehicle, params = rp.make_vehicle(plant, aero=True)
+    F = float(plant.m * plant.g)
+    speeds = np.sqrt(np.asarray(plant.rotors.allocate(jnp.asarray(F), jnp.zeros(3))) / params["k_eta"])
+    state = rp.to_rotorpy(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    state.update(wind=np.zeros(3), rotor_speeds=speeds)
+    cmd = vehicle.get_cmd_motor_speeds(state, rp.wrench_to_rotorpy(F, np.zeros(3)))
+    s_dot = vehicle._s_dot_fn(0.0, vehicle._pack_state(state), cmd)
+    np.testing.assert_allclose(s_dot[3:6], 0.0, atol=1e-12)  # no acceleration (aero: no airspeed)
+    np.testing.assert_allclose(s_dot[10:13], 0.0, atol=1e-12)
+    np.testing.assert_allclose(s_dot[16:], 0.0, atol=1e-9)  # rotors at their command
+
+
+def test_open_loop_agrees_with_quadguards_rigid_body(vehicle_scenario):
+    """A held wrench, rotors at its speeds (so the two lag models agree: both at rest),
+    aerodynamics off: RotorPy's trajectory over 0.5 s is quadguard's eqs (1)-(3) with
+    N_1, N_2 held, to the integrators' tolerance."""
+    plant = vehicle_scenario.plant
+    vehicle, params = rp.make_vehicle(plant, aero=False, rtol=1e-11, atol=1e-11)
+    F, tau = 41.0, np.array([0.05, -0.03, 0.01])
+    N1, N2 = np.array([0.05, -0.02, 0.15]), np.array([0.02, 0.01, -0.03])
+    p0, v0, Theta0, om0 = np.array([0.1, 0.2, -0.3]), np.array([0.5, -0.2, 0.1]), np.array([0.1, -0.05, 0.5]), np.array([0.1, 0.0, -0.2])
+    speeds = np.sqrt(np.asarray(plant.rotors.allocate(jnp.asarray(F), jnp.asarray(tau))) / params["k_eta"])
+    state = rp.to_rotorpy(p0, v0, Theta0, om0)
+    state.update(wind=np.zeros(3), rotor_speeds=speeds)
+    vehicle.hold_disturbance(N1, N2)
+    for _ in range(50):
+        state = vehicle.step(state, rp.wrench_to_rotorpy(F, tau), 0.01)
+    theirs = rp.from_rotorpy(state)
+
+    def f(t, y, args):
+        return plant_vector_field(y, jnp.asarray(F), jnp.asarray(tau), plant.m, plant.g, plant.J, jnp.asarray(N1), jnp.asarray(N2))
+
+    y0 = PlantState(p=jnp.asarray(p0), v=jnp.asarray(v0), Theta=jnp.asarray(Theta0), omega=jnp.asarray(om0))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(f), diffrax.Dopri8(), 0.0, 0.5, 1e-3, y0,
+        stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12), max_steps=100_000,
+    )
+    ours = jax.tree_util.tree_map(lambda x: np.asarray(x[-1]), sol.ys)
+    for a, b in zip((ours.p, ours.v, ours.Theta, ours.omega), theirs):
+        np.testing.assert_allclose(b, a, atol=1e-8)
+
+
+def test_closed_loop_cross_check(vehicle_scenario):
+    """The controller at 200 Hz on both plants, aerodynamics off: the same vehicle and
+    command stream. With a 2-ms motor lag the lag models (on thrust in quadguard, on
+    rotor speed in RotorPy) nearly coincide and the trajectories agree to 1 mm; with
+    the scenario's 30 ms they differ by a few cm in the first second, while the 0.5-rad
+    initial yaw error saturates rotors (docs/deviations.md, section 7)."""
+    sc = eqx.tree_at(lambda s: s.plant.rotors.time_constant, vehicle_scenario, 0.002)
+    ctrl = CompositeBarrier()
+    ours = simulate(sc, ctrl)
+    theirs = simulate_rotorpy(sc, ctrl, aero=False)
+    assert ours.status == theirs.status == "completed"
+    np.testing.assert_allclose(theirs.t, ours.t)
+    dp = np.linalg.norm(theirs.signals["p"] - ours.signals["p"], axis=1)
+    assert dp.max() < 1e-3
+    # the delivered thrust is RotorPy's rotors' (k_eta w^2 through the allocation)
+    # (to 0.2 N, 0.5% of hover: the two lag models part most in the first 0.1 s)
+    np.testing.assert_allclose(theirs.signals["F_delivered"], ours.signals["F_delivered"], atol=0.2)
+
+
+def test_rotorpy_needs_a_rate(vehicle_scenario, capsys):
+    from quadguard.scenario.spec import ControlSettings
+
+    sc = eqx.tree_at(lambda s: s.control, vehicle_scenario, ControlSettings())
+    with pytest.raises(QuadguardError, match="rate_hz"):
+        simulate_rotorpy(sc, CompositeBarrier())
+    rc = cli.main(["run", "--scenario", "paper", "--plant", "rotorpy", "--duration", "0.1", "--no-figures", "--out", "/tmp/qg-rp-none"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rate_hz" in err[0] and "--rate-hz" in err[0]
+
+
+def test_default_rotors_for_a_plant_without_a_rotor_table():
+    sc = load("paper", duration=0.1)
+    assert sc.plant.rotors is None
+    rotors = with_rotorpy_rotors(sc).plant.rotors
+    assert rotors.layout == "x" and np.isclose(float(rotors.T_max), float(sc.plant.F_max) / 4)
+    assert np.isclose(float(rotors.time_constant), rp.DEFAULT_TIME_CONSTANT)
