@@ -24,3 +24,19 @@ from hypothesis import settings  # noqa: E402
 settings.register_profile("reproducible", derandomize=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "reproducible"))
+
+
+# Each test module's compiled programs are dropped when it ends. Without this the one
+# pytest process holds every closed loop it ever compiled (several hundred by the end of
+# the suite); twice, in CI and in a fresh clone, XLA's CPU compiler then segfaulted at the
+# same late test (tests/test_sampled.py), which passes on its own.
+import gc  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    yield
+    jax.clear_caches()
+    gc.collect()
