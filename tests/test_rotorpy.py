@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 pytest.importorskip("rotorpy")
 
@@ -45,8 +46,8 @@ def test_frames_round_trip():
         for a, b in zip((p, v, Theta, om), back):
             np.testing.assert_allclose(b, a, atol=1e-12)
         # and RotorPy's rotation is the paper's conjugated by C
-        R_r = rp.C @ rp.rotation_zyx(Theta) @ rp.C
-        np.testing.assert_allclose(rp.rotation_zyx(Theta), np.asarray(rotation(jnp.asarray(Theta))), atol=1e-14)
+        R_r = Rotation.from_quat(rp.to_rotorpy(p, v, Theta, om)["q"]).as_matrix()
+        np.testing.assert_allclose(R_r, rp.C @ np.asarray(rotation(jnp.asarray(Theta))) @ rp.C, atol=1e-14)
         assert np.isclose(np.linalg.det(R_r), 1.0)
 
 

@@ -43,15 +43,13 @@ from quadguard.control.base import AbstractController
 from quadguard.errors import QuadguardError
 from quadguard.model import rotorpy_plant as rp
 from quadguard.model.rigid_body import PlantState
-from quadguard.model.rotors import Rotors
-from quadguard.model.sensing import DelayLine
 from quadguard.scenario.spec import Scenario, attacker_velocities, check_control, check_feasible
 from quadguard.simulate import (
     MARGIN_NAMES,
     ClosedLoopState,
     RawSolution,
     SimulationResult,
-    _event_flags,
+    control_sample,
     initial_state,
     to_result,
 )
@@ -62,38 +60,28 @@ ATTACKER_SUBSTEPS = 4
 
 def with_rotorpy_rotors(scenario: Scenario) -> Scenario:
     """The scenario whose ``plant.rotors`` describes the RotorPy vehicle: its own
-    ``[plant.rotors]``, or the default rotors of :func:`~quadguard.model.rotorpy_plant.vehicle_params`."""
-    plant = scenario.plant
-    if plant.rotors is not None:
+    ``[plant.rotors]``, or :func:`~quadguard.model.rotorpy_plant.default_rotors`."""
+    if scenario.plant.rotors is not None:
         return scenario
-    params = rp.vehicle_params(plant, aero=False)
-    rotors = Rotors(
-        layout="x",
-        arm=rp.DEFAULT_ARM,
-        k_tau=rp.DEFAULT_K_TAU,
-        time_constant=rp.DEFAULT_TIME_CONSTANT,
-        T_max=params["k_eta"] * params["rotor_speed_max"] ** 2,
-    )
+    rotors = rp.default_rotors(scenario.plant)
     return eqx.tree_at(lambda sc: sc.plant.rotors, scenario, rotors, is_leaf=lambda x: x is None)
 
 
 def _jitted_steps(scenario: Scenario, controller: AbstractController):
-    """The jitted pieces of one sample: the controller's (observe, command, flags, Euler
-    step) and the attackers' (RK4 against the vehicle's interpolated position)."""
-    knowledge, attackers, sensing = scenario.knowledge, scenario.attackers, scenario.sensing
+    """The jitted pieces of one sample: the controller's (:func:`~quadguard.simulate.control_sample`,
+    with the disturbances at the period's midpoint and the turbulence's step) and the
+    attackers' (RK4 against the vehicle's interpolated position)."""
+    attackers, plant, wind = scenario.attackers, scenario.plant, scenario.wind
     T = scenario.control.period
+    if wind is not None:
+        Phi_w, Lq_w, C_w = wind.discretise(T)
 
     @jax.jit
-    def command(t, k, y: ClosedLoopState, line):
-        if sensing is None:
-            seen_plant, seen_p_a = y.plant, y.p_a
-        else:
-            line, seen_plant, seen_p_a = line.push_and_read(k, *sensing.measure(k, y.plant, y.p_a))
-        out = controller(t, seen_plant, seen_p_a, y.controller, knowledge)
-        flags = _event_flags(scenario, controller, y, out.u[2])
-        ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
-        N1, N2 = scenario.plant.N1(t + T / 2), scenario.plant.N2(t + T / 2)
-        return out.F, out.tau, flags, ctrl, line, (seen_plant, seen_p_a), N1, N2
+    def command(k, y: ClosedLoopState, line, xw):
+        out, flags, ctrl, line, seen = control_sample(scenario, controller, k, y, line)
+        t_mid = k * T + T / 2
+        gust, xw_next = (None, None) if wind is None else (C_w @ xw, wind.advance(xw, k, Phi_w, Lq_w))
+        return out.F, out.tau, flags, ctrl, line, seen, plant.N1(t_mid), plant.N2(t_mid), gust, xw_next
 
     @jax.jit
     def advance_attackers(p_a, p0, p1):
@@ -157,12 +145,8 @@ def simulate_rotorpy(
     state = rp.to_rotorpy(ic.p, ic.v, ic.Theta, ic.omega)
     speeds = np.sqrt(np.asarray(y.rotors) / params["k_eta"])
     state.update(wind=np.zeros(3), rotor_speeds=speeds)
-    line = None
-    if sensing is not None:
-        line = DelayLine.filled(sensing.delay_samples + 1, *sensing.measure(jnp.asarray(0, jnp.int64), y.plant, y.p_a))
-    if wind is not None:
-        Phi_w, Lq_w, C_w = (np.asarray(a) for a in wind.discretise(T))
-        xw = np.asarray(wind.stationary_state(wind.key(jnp.uint32(0xFFFFFFFF)), T))
+    line = None if sensing is None else sensing.start(y.plant, y.p_a)
+    xw = None if wind is None else wind.initial_state(T)
 
     saved_t, saved_y, saved_seen = [], [], []
     flags = np.zeros(len(MARGIN_NAMES) + 2, dtype=bool)
@@ -170,10 +154,9 @@ def simulate_rotorpy(
     k = 0
     seen = None
     for k in range(n_samples + 1):
-        t = k * T
-        F, tau, fl, ctrl, line_next, seen, N1, N2 = command(jnp.asarray(t), jnp.asarray(k, jnp.int64), y, line)
+        F, tau, fl, ctrl, line_next, seen, N1, N2, gust, xw_next = command(jnp.asarray(k, jnp.int64), y, line, xw)
         if k % per_save == 0:
-            saved_t.append(t)
+            saved_t.append(k * T)
             saved_y.append(y)
             saved_seen.append(seen)
         fl = np.asarray(fl)
@@ -182,10 +165,9 @@ def simulate_rotorpy(
             break
         if k == n_samples:
             break
-        # RotorPy's step over [t, t + T] under the held command
+        # RotorPy's step over [t_k, t_k + T] under the held command, gust and disturbances
         if wind is not None:
-            state["wind"] = rp.C @ (C_w @ xw)
-            xw = Phi_w @ xw + Lq_w @ np.asarray(jax.random.normal(wind.key(k), (5,), dtype=jnp.float64))
+            state["wind"] = rp.C @ np.asarray(gust)
         vehicle.hold_disturbance(np.asarray(N1), np.asarray(N2))
         state = vehicle.step(state, rp.wrench_to_rotorpy(float(F), np.asarray(tau)), T)
         p, v, Theta, omega = rp.from_rotorpy(state)
@@ -196,7 +178,7 @@ def simulate_rotorpy(
             controller=ctrl,
             rotors=jnp.asarray(rp.rotor_thrusts(params, state["rotor_speeds"])),
         )
-        line = line_next
+        line, xw = line_next, xw_next
     wall = time.perf_counter() - t_wall
 
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731

@@ -45,7 +45,6 @@ from jaxtyping import Array, Float, PyTree
 from quadguard.control.barrier import geometry, margins, safety_margins
 from quadguard.control.base import AbstractController
 from quadguard.model.rigid_body import PlantState, plant_vector_field
-from quadguard.model.sensing import DelayLine
 from quadguard.scenario.spec import Scenario, attacker_velocities, check_control, check_feasible
 
 Scalar = Float[Array, ""]
@@ -227,6 +226,27 @@ def _event_flags(scenario: Scenario, controller: AbstractController, y: ClosedLo
     return jnp.stack(flags + [nonfinite])
 
 
+def control_sample(scenario: Scenario, controller: AbstractController, k, y: ClosedLoopState, line):
+    """One sample of sampled-data control, at ``t_k = k T``: what the controller sees
+    (the true state, or through ``[sensing]`` its noisy, delayed measurement, ``line``
+    being the delay line), its output, the stopping flags of :func:`_event_flags` at the
+    true state, and its own state advanced by one explicit Euler step.
+
+    Returns:
+        ``(out, flags, next controller state, line, (seen plant, seen p_a))``.
+    """
+    T = scenario.control.period
+    sensing = scenario.sensing
+    if sensing is None:
+        seen_plant, seen_p_a = y.plant, y.p_a
+    else:
+        line, seen_plant, seen_p_a = sensing.observe(line, k, y.plant, y.p_a)
+    out = controller(k * T, seen_plant, seen_p_a, y.controller, scenario.knowledge)
+    flags = _event_flags(scenario, controller, y, out.u[2])
+    ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
+    return out, flags, ctrl, line, (seen_plant, seen_p_a)
+
+
 def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolution:
     """Sampled-data control: the law is evaluated at ``t_k = k T``, ``T = 1/rate_hz``;
     its output ``(F, tau)`` is held over ``[t_k, t_k + T)`` (zero-order hold) and its own
@@ -245,7 +265,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
     n_save = ts.shape[0]
-    knowledge, plant, attackers = scenario.knowledge, scenario.plant, scenario.attackers
+    plant, attackers = scenario.plant, scenario.attackers
     n_flags = len(MARGIN_NAMES) + 2
 
     wind = scenario.wind
@@ -269,18 +289,10 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
 
     sensing = scenario.sensing
 
-    def observe(line, k, y):
-        """What the controller sees at sample k: the true state, or its noisy, delayed measurement."""
-        if sensing is None:
-            return line, y.plant, y.p_a
-        return line.push_and_read(k, *sensing.measure(k, y.plant, y.p_a))
-
     def sample(carry, _):
         y, k, alive, mask, line, xw = carry
         t = k * T
-        line, seen_plant, seen_p_a = observe(line, k, y)
-        out = controller(t, seen_plant, seen_p_a, y.controller, knowledge)
-        flags = _event_flags(scenario, controller, y, out.u[2])
+        out, flags, ctrl, line, seen = control_sample(scenario, controller, k, y, line)
         stop = alive & jnp.any(flags)
         mask = jnp.where(stop, flags, mask)
         alive = alive & ~stop
@@ -291,12 +303,11 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
             max_steps=control.substeps,
         )
         ps, p_a, rotors = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
-        ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
         nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl, rotors=rotors)
         y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
         if wind is not None:  # the turbulence filters' exact step, driven by sample k's draw
-            xw = Phi_w @ xw + Lq_w @ jax.random.normal(wind.key(k), (5,), dtype=jnp.float64)
-        return (y, k + alive.astype(k.dtype), alive, mask, line, xw), (seen_plant, seen_p_a)
+            xw = wind.advance(xw, k, Phi_w, Lq_w)
+        return (y, k + alive.astype(k.dtype), alive, mask, line, xw), seen
 
     def interval(carry, _):
         carry, seen = jax.lax.scan(sample, carry, None, length=per_save)
@@ -306,20 +317,15 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
 
     y0 = initial_state(scenario, controller)
     k0 = jnp.array(0, dtype=jnp.int64)
-    if sensing is None:
-        line = None
-    else:
-        line = DelayLine.filled(sensing.delay_samples + 1, *sensing.measure(k0, y0.plant, y0.p_a))
-    xw0 = None if wind is None else wind.stationary_state(wind.key(jnp.uint32(0xFFFFFFFF)), T)  # turbulence at t = 0
+    line = None if sensing is None else sensing.start(y0.plant, y0.p_a)
+    xw0 = None if wind is None else wind.initial_state(T)  # turbulence at t = 0
     start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line, xw0)
     (y_end, k_end, alive, mask, line_end, _), (ys, t_saved, seen_saved) = jax.lax.scan(
         interval, start, None, length=n_save - 1
     )
     # a run that stops mid-interval: its end state is checked once more at t_end (a stop
     # found in the last sample of the horizon is seen here too)
-    _, *seen_final = observe(line_end, k_end, y_end)
-    out_end = controller(k_end * T, seen_final[0], seen_final[1], y_end.controller, knowledge)
-    end_flags = _event_flags(scenario, controller, y_end, out_end.u[2])
+    _, end_flags, _, _, seen_final = control_sample(scenario, controller, k_end, y_end, line_end)
     late = alive & jnp.any(end_flags)
     mask = jnp.where(late, end_flags, mask)
     t_saved = jnp.where(late & (jnp.arange(n_save - 1) == n_save - 2), jnp.inf, t_saved)

@@ -129,7 +129,7 @@ tube ``eps < d_e < Omega_H`` narrows faster than those rates let ``h_upper`` and
 safety row (from 7.86 s, the upper row alone); the box-corner thrust of the fallback
 then drives the attitude loop's rhohat_J from 0.54 to 475 and the run stalls at 8.29 s
 (the step budget). With ``alpha_1 = alpha_2 = 2`` every row is feasible on every sample
-of the 20 s run (largest residual 7e-15 N) and the run completes in 1,983 steps, with
+of the 20 s run (largest residual 7e-15 N) and the run completes in 1,995 steps, with
 margins 1.148 / -0.0073 / 0.115 m (the 7 mm upper violation, 14.8-17.9 s, is the
 realised thrust lagging the command through the attitude loop, not the QP). So the
 defaults are 2 /s: 1 /s was chosen when M_3 guarded the safety row alone, and a filter

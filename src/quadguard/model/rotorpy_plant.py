@@ -41,9 +41,12 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from quadguard.errors import QuadguardError
+from quadguard.model.rigid_body import rotation
+from quadguard.model.rotors import Rotors
 
 #: the rotation by pi about x that maps the paper's z-down frames to RotorPy's z-up ones
 C = np.diag([1.0, -1.0, -1.0])
@@ -83,24 +86,11 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     return np.array([phi, theta, psi])
 
 
-def rotation_zyx(Theta: np.ndarray) -> np.ndarray:
-    """R(Theta), body to inertial, z-down (eq 4), in NumPy."""
-    phi, theta, psi = Theta
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
-    return np.array(
-        [
-            [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
-            [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
-            [-st, sf * ct, cf * ct],
-        ]
-    )
-
-
 def to_rotorpy(p, v, Theta, omega) -> dict[str, np.ndarray]:
     """The paper's rigid-body state as RotorPy's ``x, v, q, w`` (z-up, ``q = [x, y, z, w]``)."""
     from scipy.spatial.transform import Rotation
 
-    R_r = C @ rotation_zyx(np.asarray(Theta, dtype=float)) @ C
+    R_r = C @ np.asarray(rotation(jnp.asarray(Theta, dtype=jnp.float64))) @ C
     return {
         "x": C @ np.asarray(p, dtype=float),
         "v": C @ np.asarray(v, dtype=float),
@@ -139,27 +129,32 @@ def rotor_geometry(layout: str, arm: float) -> tuple[np.ndarray, np.ndarray]:
     return pos, np.array([1.0, -1.0, 1.0, -1.0])
 
 
+def default_rotors(plant) -> Rotors:
+    """The rotors of a plant without a ``[plant.rotors]`` table: docs/deviations.md's X
+    layout (arm 0.25 m, yaw-moment ratio 0.016 m, 30-ms lag), each rotor ``F_max / 4``."""
+    if not math.isfinite(float(plant.F_max)):
+        raise QuadguardError(
+            "--plant rotorpy needs rotor limits: set [plant] F_max (each rotor gets F_max / 4) "
+            "or a [plant.rotors] table"
+        )
+    return Rotors(
+        layout="x", arm=DEFAULT_ARM, k_tau=DEFAULT_K_TAU, time_constant=DEFAULT_TIME_CONSTANT, T_max=float(plant.F_max) / 4.0
+    )
+
+
 def vehicle_params(plant, *, aero: bool = True) -> dict[str, Any]:
     """RotorPy's ``quad_params`` for the scenario's plant (module docstring).
 
     Args:
-        plant: a :class:`~quadguard.scenario.spec.Plant` (m, J, F_max, optional rotors).
+        plant: a :class:`~quadguard.scenario.spec.Plant` (m, J, and its rotors, else
+            :func:`default_rotors`).
         aero: include the scaled aerodynamic coefficients (else zero).
     """
     m = float(plant.m)
     J = np.asarray(plant.J, dtype=float)
-    rotors = plant.rotors
-    if rotors is not None:
-        layout, arm, k_tau = rotors.layout, float(rotors.arm), float(rotors.k_tau)
-        tau_m, T_max = float(rotors.time_constant), float(rotors.T_max)
-    else:
-        if not math.isfinite(float(plant.F_max)):
-            raise QuadguardError(
-                "--plant rotorpy needs rotor limits: set [plant] F_max (each rotor gets F_max / 4) "
-                "or a [plant.rotors] table"
-            )
-        layout, arm, k_tau, tau_m = "x", DEFAULT_ARM, DEFAULT_K_TAU, DEFAULT_TIME_CONSTANT
-        T_max = float(plant.F_max) / 4.0
+    rotors = plant.rotors if plant.rotors is not None else default_rotors(plant)
+    layout, arm, k_tau = rotors.layout, float(rotors.arm), float(rotors.k_tau)
+    tau_m, T_max = float(rotors.time_constant), float(rotors.T_max)
     pos, spin = rotor_geometry(layout, arm)
     Jr = C @ J @ C
     g = float(plant.g)

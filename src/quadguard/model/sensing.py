@@ -57,6 +57,17 @@ class Sensing(eqx.Module):
         )
         return measured, p_a + self.sigma_p_a * n[4:].reshape(p_a.shape)
 
+    def start(self, plant: PlantState, p_a: Float[Array, "N 3"]) -> DelayLine:
+        """The delay line at t = 0, filled with sample 0's measurement."""
+        return DelayLine.filled(self.delay_samples + 1, *self.measure(jnp.asarray(0, dtype=jnp.int64), plant, p_a))
+
+    def observe(
+        self, line: DelayLine, k: Int[Array, ""], plant: PlantState, p_a: Float[Array, "N 3"]
+    ) -> tuple[DelayLine, PlantState, Float[Array, "N 3"]]:
+        """Take sample k's measurement; return the delay line and what the controller
+        sees at sample k (the measurement of sample ``k - delay_samples``)."""
+        return line.push_and_read(k, *self.measure(k, plant, p_a))
+
 
 class DelayLine(eqx.Module):
     """A ring buffer of the last ``delay_samples + 1`` measurements."""

@@ -135,6 +135,15 @@ class Wind(eqx.Module):
         P = 0.5 * (P + P.T) + 1e-30 * jnp.eye(5)
         return jnp.linalg.cholesky(P) @ jax.random.normal(key, (5,), dtype=jnp.float64)
 
+    def initial_state(self, T: float) -> Float[Array, "5"]:
+        """The filters' state at t = 0: a stationary draw, from a key of its own."""
+        return self.stationary_state(self.key(jnp.uint32(0xFFFFFFFF)), T)
+
+    def advance(self, x: Float[Array, "5"], k, Phi: Float[Array, "5 5"], Lq: Float[Array, "5 5"]) -> Float[Array, "5"]:
+        """The filters' exact step over one sample period (``Phi, Lq`` of
+        :meth:`discretise`), driven by sample k's draw."""
+        return Phi @ x + Lq @ jax.random.normal(self.key(k), (5,), dtype=jnp.float64)
+
     def key(self, k) -> Array:
         """The key of sample k's draw (a stream apart from the sensor noise's, whatever the seeds)."""
         return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(self.seed), 0x57494E44), k)

@@ -140,9 +140,7 @@ def run_and_write(
 
     if plant == "rotorpy":
         from quadguard.cosimulate import simulate_rotorpy
-        from quadguard.model.rotorpy_plant import require_rotorpy
 
-        require_rotorpy()
         result = simulate_rotorpy(scenario, controller, aero=aero)
     else:
         from quadguard.simulate import simulate
