@@ -6,10 +6,11 @@ velocity pdot_a and disturbance N_1, Steps 1-2 and the timing law give
 
   d/dt (k_p V_p + V_v + V_s) = -k_p (K_e eta_e^2 + K_a eta_a^2) - K_v |z_v|^2 - K_s z_s^2
         - deltahat (k_p r(|G_1|) + r(|H_a^T z_v|) + r(|z_s v_d,da|)) - muhat_m r(|z_v|)
-        + z_v^T N_1 / m - (pdot_a - What^T B_a)^T c          [+ k_p D1 term]
+        + z_v^T (N_1 / m - dhat) - (pdot_a - What^T B_a)^T c          [+ k_p D1 term]
 
 with c = k_p G_1 - H_a^T z_v - z_s v_d,da e_a, r(x) = x^2 / sqrt(x^2 + eps_r^2), k_p = 1
-as printed (deviation D4 weights V_p), and for D1 the extra
+as printed (deviation D4 weights V_p), dhat = 0 as printed (deviation D8's disturbance
+estimate otherwise), and for D1 the extra
 lambda^2 (G_2^T a0 - N) / (|G_2|^2 + lambda^2).
 The left side is computed by one independent forward-mode derivative of the three
 functions along the state's actual velocity, so the identity checks h_s, H_p, H_a,
@@ -90,6 +91,8 @@ def random_state(seed, controller, n_attackers=1):
     )
     pa_dot = jnp.asarray(r.normal(size=(N, 3)))  # arbitrary true attacker velocities
     N1 = jnp.asarray(r.normal(size=3) * 0.2)
+    if controller.disturbance is not None:  # D8: an arbitrary disturbance estimate
+        state = eqx.tree_at(lambda st: st.zeta_d, state, jnp.asarray(r.normal(size=3)), is_leaf=lambda x: x is None)
     return plant, p_a, state, pa_dot, N1
 
 
@@ -127,6 +130,9 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
     Delta = pa_dot - va_hat
     k_p = ctrl.k_p(KN)
+    # D8: the velocity loop cancels the observed disturbance dhat, so z_v' carries
+    # N_1/m - dhat where (24) as printed leaves N_1/m
+    d_hat = jnp.zeros(3) if ctrl.disturbance is None else ctrl.disturbance.estimate(st.zeta_d, plant.v)
     w = jnp.einsum("jik,j->ik", H_a, z_v)  # H_a,i^T z_v, one row per attacker
     c = k_p * sf.G_1 - w + z_s * sig_pa
     rhs = (
@@ -135,7 +141,7 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
         - GAINS.K_s * z_s**2
         - jnp.sum(st.delta_hat * (k_p * rows_r(sf.G_1) + rows_r(w) + rows_r(z_s * sig_pa)))
         - st.mu_m_hat * robust_gain(z_v @ z_v, EPS_R)
-        + z_v @ N1 / M_MASS
+        + z_v @ (N1 / M_MASS - d_hat)
         - jnp.sum(Delta * c)
     )
     # Step 1's residual: what the stabilising function leaves of the demanded decrease

@@ -28,8 +28,9 @@ DATA = Path(__file__).resolve().parent / "data"
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "multi"
 
 
-@pytest.mark.parametrize("variant", ["default", "weighted"])
-def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant):
+# the golden values' keys: "default" was D1-D7 then, the `rows` variant now (D8 came later)
+@pytest.mark.parametrize("variant,golden_key", [("rows", "default"), ("weighted", "weighted")])
+def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant, golden_key):
     """The jitted closed-loop right-hand side of the paper scenario, at its initial state
     and at a perturbed one, equals bit for bit what the one-attacker code (commit
     2340ba9, before attackers became a list) computed: the generalisation adds no
@@ -43,7 +44,7 @@ def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant):
     y1 = jax.tree_util.tree_map(lambda x: x + 0.0123 * jnp.cos(jnp.arange(x.size).reshape(x.shape) + 1.0), y0)
     for tag, y in (("dy0", y0), ("dy1", y1)):
         for i, leaf in enumerate(jax.tree_util.tree_leaves(f(y))):
-            np.testing.assert_array_equal(np.asarray(leaf).ravel(), golden[f"{variant}-{tag}-{i}"])
+            np.testing.assert_array_equal(np.asarray(leaf).ravel(), golden[f"{golden_key}-{tag}-{i}"])
 
 
 def test_nearest_distance_is_a_smooth_lower_bound_of_the_minimum():

@@ -66,6 +66,7 @@ from quadguard.control.base import (
     attitude_stage,
     start_command_filter,
 )
+from quadguard.control.disturbance import DisturbanceObserver
 from quadguard.control.observer import AttackerObserver, ObserverState
 from quadguard.control.qp import project_rows
 from quadguard.model.rigid_body import E_Z, PlantState
@@ -85,6 +86,7 @@ class CompositeBarrierState(eqx.Module):
     mu_m_hat: Scalar  # bound of the attitude-lag/N_1 term       (31)
     attitude: AttitudeState
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
+    zeta_d: Vec3 | None = None  # disturbance observer (D8): dhat = zeta_d + L v; None without it
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -141,6 +143,9 @@ class CompositeBarrier(AbstractController):
         yield_path_speed: D7's QP also chooses the path-speed reference sigma (else
             sigma = v_d).
         observer: the attacker observer used with ``attacker_velocity="observer"``.
+        disturbance: D8, an observer of the external acceleration whose estimate the
+            velocity loop cancels (:class:`~quadguard.control.disturbance.DisturbanceObserver`);
+            ``None`` leaves it out (N_1 is then covered by muhat_m alone, as printed).
         attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
 
@@ -154,6 +159,7 @@ class CompositeBarrier(AbstractController):
     tracking_softness: float = eqx.field(static=True, default=1.0)
     yield_path_speed: bool = eqx.field(static=True, default=False)
     observer: AttackerObserver = AttackerObserver()
+    disturbance: DisturbanceObserver | None = DisturbanceObserver()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
@@ -174,26 +180,33 @@ class CompositeBarrier(AbstractController):
             barrier_weight=1.0,
             attacker_velocity="rbf",
             step1="composite",
+            disturbance=None,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
     @classmethod
     def regularised(cls) -> CompositeBarrier:
         """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
-        return cls(barrier_weight=1.0, attacker_velocity="rbf", step1="composite", attitude=AttitudeLoop())
+        return cls(barrier_weight=1.0, attacker_velocity="rbf", step1="composite", disturbance=None, attitude=AttitudeLoop())
 
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(attacker_velocity="rbf", step1="composite")
+        return cls(attacker_velocity="rbf", step1="composite", disturbance=None)
+
+    @classmethod
+    def rows(cls) -> CompositeBarrier:
+        """quadguard 0.3's default: D1-D7, without the disturbance observer D8."""
+        return cls(disturbance=None)
 
     @classmethod
     def variants(cls) -> dict[str, CompositeBarrier]:
         """The named variants, by name (``quadguard run --variant NAME``)."""
         return {
             "default": cls(),
+            "rows": cls.rows(),
             "weighted": cls.weighted(),
-            "observer": cls(step1="composite"),
+            "observer": cls(step1="composite", disturbance=None),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }
@@ -353,6 +366,7 @@ class CompositeBarrier(AbstractController):
             mu_m_hat=ic.mu_m_hat0,
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
             observer=self.observer.init(scenario.p_a0) if self.attacker_velocity == "observer" else None,
+            zeta_d=None if self.disturbance is None else self.disturbance.init(ic.v0),
         )
         return start_command_filter(self, scenario, state)
 
@@ -440,6 +454,9 @@ class CompositeBarrier(AbstractController):
             + robust_a
             + state.mu_m_hat * z_v / jnp.sqrt(z_v @ z_v + eps_r**2)
         )
+        if self.disturbance is not None:  # D8: the observed external acceleration, cancelled
+            d_hat = self.disturbance.estimate(state.zeta_d, v)
+            u_bar = u_bar + d_hat
         u = m * u_bar
 
         # Timing law (27), on sigma (= v_d as printed)
@@ -456,6 +473,7 @@ class CompositeBarrier(AbstractController):
 
         # Steps 3-4: attitude extraction and attitude loop
         att = attitude_stage(self.attitude, t, u, plant, state.attitude, knowledge)
+        zeta_d_dot = None if self.disturbance is None else self.disturbance(state.zeta_d, v, plant.Theta, att.F, m, g)
 
         state_dot = CompositeBarrierState(
             s=sdot,
@@ -465,6 +483,7 @@ class CompositeBarrier(AbstractController):
             mu_m_hat=mu_m_dot,
             attitude=att.state_dot,
             observer=obs_dot,
+            zeta_d=zeta_d_dot,
         )
         signals = {
             "eta_e": sf.eta_e,
@@ -482,6 +501,7 @@ class CompositeBarrier(AbstractController):
             "delta_hat": delta_hat,
             "mu_m_hat": state.mu_m_hat,
             "va_hat": va_hat,
+            **({} if self.disturbance is None else {"d_hat": d_hat}),
             **att.signals,
         }
         return ControlOutput(
