@@ -40,7 +40,10 @@ def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant, 
     ctrl = make_controller("composite_barrier", variant)
     golden = np.load(DATA / "one_attacker_rhs.npz")
     f = jax.jit(lambda y: closed_loop_vector_field(jnp.asarray(0.3), y, (sc, ctrl)))
-    y0 = initial_state(sc, ctrl)
+    # the initial state as the golden values were made from it: the first command (the
+    # command filter's start) evaluated op by op, not jitted, which rounds differently
+    with jax.disable_jit():
+        y0 = initial_state(sc, ctrl)
     y1 = jax.tree_util.tree_map(lambda x: x + 0.0123 * jnp.cos(jnp.arange(x.size).reshape(x.shape) + 1.0), y0)
     for tag, y in (("dy0", y0), ("dy1", y1)):
         for i, leaf in enumerate(jax.tree_util.tree_leaves(f(y))):

@@ -46,7 +46,7 @@ def test_first_sample_is_a_held_output_and_an_euler_step(paper):
     ctrl = CompositeBarrier()
     raw = eqx.filter_jit(solve)(sc, ctrl)
     y0 = initial_state(sc, ctrl)
-    out = ctrl(0.0, y0.plant, y0.p_a, y0.controller, sc.knowledge)
+    out = eqx.filter_jit(lambda c, y: c(0.0, y.plant, y.p_a, y.controller, sc.knowledge))(ctrl, y0)
     T = 0.01
     y1 = jax.tree_util.tree_map(lambda x: x[1], raw.ys)
     expected_ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y0.controller, out.state_dot)

@@ -95,8 +95,15 @@ def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedL
     rotors = scenario.plant.rotors
     if rotors is None:
         return y
+    return dataclasses.replace(y, rotors=_first_rotor_command(controller, scenario, y))
+
+
+@eqx.filter_jit
+def _first_rotor_command(controller: AbstractController, scenario: Scenario, y: ClosedLoopState):
+    # jitted, for the same reason as control.base.start_command_filter: called outside a
+    # trace, the law would run op by op
     out = controller(jnp.asarray(0.0), y.plant, y.p_a, y.controller, scenario.knowledge)
-    return dataclasses.replace(y, rotors=rotors.command(out.F, out.tau))
+    return scenario.plant.rotors.command(out.F, out.tau)
 
 
 def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractController) -> dict:

@@ -13,6 +13,7 @@ import abc
 from typing import Any, NamedTuple
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
 from quadguard.model.rigid_body import PlantState
@@ -103,13 +104,16 @@ def initial_plant(scenario: Scenario) -> PlantState:
     return PlantState(p=ic.p0, v=ic.v0, Theta=ic.Theta0, omega=ic.omega0)
 
 
+@eqx.filter_jit
+def _first_desired_attitude(controller: AbstractController, scenario: Scenario, state: PyTree) -> Vec3:
+    # jitted: outside a trace (a controller's init called on its own), JAX would run the
+    # law's few thousand operations one by one, about 30 s on the first call of a process
+    return controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge).Theta_d
+
+
 def start_command_filter(controller: AbstractController, scenario: Scenario, state: PyTree) -> PyTree:
     """Set the command filter of ``state.attitude`` on the first desired attitude.
 
     u(0) does not depend on the filter state, so one evaluation of the law at t = 0
     gives Theta_d(0)."""
-    import equinox as eqx
-    import jax.numpy as jnp
-
-    out = controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge)
-    return eqx.tree_at(lambda st: st.attitude.Theta_c, state, out.Theta_d)
+    return eqx.tree_at(lambda st: st.attitude.Theta_c, state, _first_desired_attitude(controller, scenario, state))
