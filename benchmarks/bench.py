@@ -461,7 +461,7 @@ def main(argv=None) -> int:
     result["targets"] = checks
     result["smoke"] = bool(args.smoke)
     result["notes"] = [
-        "solver settings: the defaults (Tsit5, rtol 1e-7, atol 1e-9); tests/test_accuracy.py checks them "
+        "solver settings: the defaults (Tsit5, rtol 1e-7, atol 1e-9); tests/test_closed_loop.py checks them "
         "against a 100x tighter run",
         f"sweep_runs_per_s and sweep_1000_wall_s use a {args.sweep_horizon:g}-s horizon of the paper scenario, "
         "not its 20 s; the full-horizon figure is details.sweep_full_horizon (measured at a small batch; its "

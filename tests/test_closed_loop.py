@@ -1,6 +1,9 @@
 """The paper's claims for its controller, checked over the closed loop of the
 default `make run` (Section VI scenario, default composite-barrier variant, actuator
-limits on), and the documented failure of the law as printed."""
+limits on); its accuracy against a 100 times tighter integration; D8's disturbance
+estimate along it; and the documented failure of the law as printed."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -8,6 +11,7 @@ import pytest
 import quadguard as qg
 from quadguard import metrics
 from quadguard.control import CompositeBarrier
+from quadguard.simulate import MARGIN_NAMES
 
 pytestmark = pytest.mark.slow
 
@@ -20,6 +24,40 @@ def paper_run():
 @pytest.fixture(scope="module")
 def paper_summary(paper_run):
     return metrics.summary(paper_run)
+
+
+def test_default_tolerances_match_a_100x_tighter_run(paper_run):
+    """Speed never comes from accuracy: the default solver settings (the ones every
+    benchmark uses) reproduce the paper run of a 100 times tighter integration to 1e-3 m
+    in position and 1e-3 in every constraint margin."""
+    default = paper_run.scenario
+    settings = default.solver
+    tight = dataclasses.replace(
+        default, solver=dataclasses.replace(settings, rtol=settings.rtol / 100, atol=settings.atol / 100)
+    )
+    a, b = paper_run, qg.simulate(tight, CompositeBarrier())
+    assert a.status == b.status == "completed"
+    assert b.num_steps > a.num_steps  # the tight run really is a different integration
+    np.testing.assert_allclose(a.t, b.t)
+    dp = np.max(np.linalg.norm(a.signals["p"] - b.signals["p"], axis=-1))
+    assert dp <= 1e-3, f"position differs by {dp:.3g} m"
+    for name in MARGIN_NAMES:
+        key = f"margin_{name}"
+        dm = np.max(np.abs(a.signals[key] - b.signals[key]))
+        assert dm <= 1e-3, f"{key} differs by {dm:.3g}"
+
+
+def test_disturbance_estimate_is_the_first_order_filter_of_N1(paper_run, paper_summary):
+    """D8 along the paper run: the thrust is delivered as commanded (never saturated), so
+    the external acceleration is exactly N_1(t)/m, A_i cos(w_i t)/m, and the estimate is its
+    first-order filter from 0, in closed form
+    dhat_i = (A_i/m) L/(L^2 + w_i^2) (L cos w_i t + w_i sin w_i t - L e^{-L t})."""
+    assert paper_summary["saturation"]["thrust"]["time_saturated_s"] == 0.0
+    L = CompositeBarrier().disturbance.bandwidth
+    t = paper_run.t[:, None]
+    A, w, m = np.array([0.05, 0.05, 0.15]), np.array([0.1, 0.2, 0.2]), 4.0  # the paper's N_1, Section VI
+    expected = A / m * L / (L**2 + w**2) * (L * np.cos(w * t) + w * np.sin(w * t) - L * np.exp(-L * t))
+    np.testing.assert_allclose(paper_run.signals["ctrl_d_hat"], expected, rtol=0, atol=2e-5)
 
 
 def test_run_completes_and_every_signal_is_finite(paper_run, paper_summary):

@@ -1,7 +1,8 @@
 """D8, the disturbance observer of the velocity loop: its estimate is a first-order
-filter of the external acceleration (an identity), a constant force is estimated as that
-filter predicts along the closed loop, and with it the controller keeps every constraint
-where a drag of RotorPy's size breaks the loop without it (docs/deviations.md, D8)."""
+filter of the external acceleration (an identity), and with it the controller keeps every
+constraint where a drag of RotorPy's size breaks the loop without it (docs/deviations.md,
+D8). Along the paper run the estimate is the closed-form filter of N_1(t)/m
+(tests/test_closed_loop.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import quadguard  # noqa: F401  (x64)
 from quadguard.control import CompositeBarrier
 from quadguard.control.disturbance import DisturbanceObserver
 from quadguard.model.rigid_body import E_Z, rotation, translational_acceleration
-from quadguard.scenario.file import load_scenario
+from quadguard.scenario.file import load
 from quadguard.simulate import simulate
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -46,42 +47,10 @@ def test_the_estimate_of_a_plant_acceleration_is_its_external_force():
     np.testing.assert_allclose(vdot - g * E_Z + F * rotation(Theta)[:, 2] / m, N1 / m, atol=1e-14)
 
 
-def _paper_with(tmp_path, name, replace: dict[str, str]):
-    text = (EXAMPLES / "paper.toml").read_text()
-    for old, new in replace.items():
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    return load_scenario(path)
-
-
-@pytest.mark.slow
-def test_a_constant_force_is_estimated_as_the_filter_predicts_along_the_closed_loop(tmp_path):
-    """With N_1 constant (and the thrust delivered as commanded), dhat(t) = (N_1/m)(1 - e^{-L t})
-    along the whole closed loop: the estimate converges at the observer's own rate."""
-    sc = _paper_with(
-        tmp_path,
-        "constant-force",
-        {
-            'N1 = ["0.05*cos(0.1*t)", "0.05*cos(0.2*t)", "0.15*cos(0.2*t)"]': 'N1 = ["0.8", "-0.6", "0.4"]',
-            "duration = 20.0": "duration = 4.0",
-        },
-    )
-    ctrl = CompositeBarrier()
-    res = simulate(sc, ctrl)
-    assert res.status == "completed"
-    L = ctrl.disturbance.bandwidth
-    expected = np.outer(1.0 - np.exp(-L * res.t), np.array([0.8, -0.6, 0.4]) / 4.0)
-    np.testing.assert_allclose(res.signals["ctrl_d_hat"], expected, atol=1e-6)
-
-
 @pytest.mark.study
 def test_with_a_drag_of_rotorpy_size_the_observer_keeps_what_the_loop_without_it_loses():
     """The paper vehicle (200 Hz, 30-ms rotors, light turbulence) with a drag of 1.8 N s/m
     instead of 0.25: D1-D7 break the upper constraint at the encounter, D8 keeps every one."""
-    from quadguard.scenario.file import load
-
     text = (EXAMPLES / "paper-vehicle.toml").read_text()
     assert 'intensity = "light"' in text
     import tempfile
