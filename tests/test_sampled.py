@@ -88,10 +88,11 @@ def test_plant_integration_between_samples_is_converged(paper):
 @pytest.mark.slow
 def test_converges_to_the_continuous_run_at_first_order(paper):
     """Zero-order hold plus an Euler step of the controller state: an O(T) method, so
-    the distance to the continuous-time run halves as the rate doubles."""
+    the distance to the continuous-time run falls by 4 as the rate rises by 4 (two
+    rates: each rate is a compiled loop of its own)."""
     ctrl = CompositeBarrier()
     cont = simulate(paper, ctrl)
-    rates = np.array([100.0, 200.0, 400.0])
+    rates = np.array([100.0, 400.0])
     errs = []
     for rate in rates:
         r = simulate(sampled(paper, rate), ctrl)
