@@ -43,7 +43,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, PyTree
 
 from quadguard.control.barrier import geometry, margins, safety_margins
-from quadguard.control.base import AbstractController
+from quadguard.control.base import AbstractController, first_output
 from quadguard.model.rigid_body import PlantState, plant_vector_field
 from quadguard.scenario.spec import Scenario, attacker_velocities, check_control, check_feasible
 
@@ -95,15 +95,8 @@ def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedL
     rotors = scenario.plant.rotors
     if rotors is None:
         return y
-    return dataclasses.replace(y, rotors=_first_rotor_command(controller, scenario, y))
-
-
-@eqx.filter_jit
-def _first_rotor_command(controller: AbstractController, scenario: Scenario, y: ClosedLoopState):
-    # jitted, for the same reason as control.base.start_command_filter: called outside a
-    # trace, the law would run op by op
-    out = controller(jnp.asarray(0.0), y.plant, y.p_a, y.controller, scenario.knowledge)
-    return scenario.plant.rotors.command(out.F, out.tau)
+    out = first_output(controller, scenario, y.controller)
+    return dataclasses.replace(y, rotors=rotors.command(out.F, out.tau))
 
 
 def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractController) -> dict:

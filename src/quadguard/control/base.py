@@ -105,10 +105,12 @@ def initial_plant(scenario: Scenario) -> PlantState:
 
 
 @eqx.filter_jit
-def _first_desired_attitude(controller: AbstractController, scenario: Scenario, state: PyTree) -> Vec3:
-    # jitted: outside a trace (a controller's init called on its own), JAX would run the
-    # law's few thousand operations one by one, about 30 s on the first call of a process
-    return controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge).Theta_d
+def first_output(controller: AbstractController, scenario: Scenario, state: PyTree) -> ControlOutput:
+    """The law at t = 0 on the initial plant and attacker (the command filter's start, the
+    rotors' trim). Jitted: outside a trace (a controller's init called on its own), JAX
+    would run the law's few thousand operations one by one, about 30 s on the first call
+    of a process."""
+    return controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge)
 
 
 def start_command_filter(controller: AbstractController, scenario: Scenario, state: PyTree) -> PyTree:
@@ -116,4 +118,4 @@ def start_command_filter(controller: AbstractController, scenario: Scenario, sta
 
     u(0) does not depend on the filter state, so one evaluation of the law at t = 0
     gives Theta_d(0)."""
-    return eqx.tree_at(lambda st: st.attitude.Theta_c, state, _first_desired_attitude(controller, scenario, state))
+    return eqx.tree_at(lambda st: st.attitude.Theta_c, state, first_output(controller, scenario, state).Theta_d)

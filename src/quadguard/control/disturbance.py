@@ -31,7 +31,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from quadguard.model.rigid_body import E_Z, rotation
+from quadguard.model.rigid_body import translational_acceleration
 
 Vec3 = Float[Array, "3"]
 Scalar = Float[Array, ""]
@@ -59,5 +59,5 @@ class DisturbanceObserver(eqx.Module):
     def __call__(self, zeta: Vec3, v: Vec3, Theta: Vec3, F: Scalar, m: Scalar, g: Scalar) -> Vec3:
         """``zeta'`` given the measured v, Theta and the commanded thrust F."""
         L = self.bandwidth
-        model = g * E_Z - F * rotation(Theta)[:, 2] / m
+        model = translational_acceleration(Theta, F, m, g, jnp.zeros(3))  # eq (1) without N_1
         return -L * zeta - L * (L * v + model)
