@@ -93,6 +93,10 @@ def random_state(seed, controller, n_attackers=1):
     N1 = jnp.asarray(r.normal(size=3) * 0.2)
     if controller.disturbance is not None:  # D8: an arbitrary disturbance estimate
         state = eqx.tree_at(lambda st: st.zeta_d, state, jnp.asarray(r.normal(size=3)), is_leaf=lambda x: x is None)
+    if controller.predicts:  # D9: an arbitrary predicted attacker velocity
+        state = eqx.tree_at(
+            lambda st: st.v_a_pred, state, jnp.asarray(r.normal(size=(N, 3))), is_leaf=lambda x: x is None
+        )
     return plant, p_a, state, pa_dot, N1
 
 
@@ -101,8 +105,8 @@ def rows_r(x):
     return robust_gain(jnp.sum(x**2, axis=-1), EPS_R)
 
 
-def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None):
-    sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo)
+def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None, vp=None):
+    sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo, vp)
     z_v = v - sf.alpha_v
     z_s = sdot - sf.sigma  # sigma = v_d(s, d_a) as printed; D7's path-speed reference
     return controller.k_p(KN) * sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
@@ -119,10 +123,13 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     if st.observer is not None:  # D6: the observer's estimate is a state with a known rate
         vo = st.observer.v_a_hat
         primals, tangents = primals + (vo,), tangents + (dst.observer.v_a_hat,)
+    vp = st.v_a_pred
+    if vp is not None:  # D9: the predicted attacker velocity is a filter state with a known rate
+        primals, tangents = primals + (vp,), tangents + (dst.v_a_pred,)
     _, lhs = jax.jvp(lambda *a: lyapunov_sum(ctrl, *a), primals, tangents)
 
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
-    ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo)  # noqa: E731
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
+    ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo, vp)  # noqa: E731
     H_a = -jax.jacfwd(lambda q: ref(q).alpha_v)(p_a)  # (3, N, 3)
     sig_pa = jax.jacfwd(lambda q: ref(q).sigma)(p_a)  # (N, 3); = -v_d,da e_a as printed
     z_v = plant.v - sf.alpha_v
@@ -146,16 +153,28 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
     )
     # Step 1's residual: what the stabilising function leaves of the demanded decrease
     # (zero as printed; the lambda^2 term of D1, checked on its own below; D7's bound)
-    rhs = rhs + k_p * step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat)
+    rhs = rhs + k_p * step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp)
     return lhs, rhs
 
 
-def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat):
+def terms_and_rate(ctrl, s, p, p_a, vp, sdot, pdot, pa_dot, va_hat):
+    """The terms of V_p (D9's safety terms where the controller predicts) and their rate
+    along (sdot, pdot, pa_dot) and, under D9, the prediction filter's known rate."""
+    if vp is None:
+        return jax.jvp(lambda s_, p_, q: barrier.barrier_terms(KN.mission, s_, p_, q), (s, p, p_a), (sdot, pdot, pa_dot))
+    vp_dot = ctrl.lookahead(vp, va_hat)
+    return jax.jvp(
+        lambda s_, p_, q, w: barrier.barrier_terms(KN.mission, s_, p_, q, w, ctrl.lookahead),
+        (s, p, p_a, vp),
+        (sdot, pdot, pa_dot, vp_dot),
+    )
+
+
+def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
     """R = V_p' + K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|) along sdot = sigma,
     pdot = alpha_v, pdot_a = vhat_a."""
-    _, Vp_dot = jax.jvp(
-        lambda s_, p_, q: barrier.composite_barrier(KN.mission, s_, p_, q), (s, p, p_a), (sf.sigma, sf.alpha_v, va_hat)
-    )
+    _, terms_dot = terms_and_rate(ctrl, s, p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
+    Vp_dot = jnp.sum(terms_dot)
     return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * jnp.sum(sf.eta_a**2) + jnp.sum(delta_hat * rows_r(sf.G_1))
 
 
@@ -205,25 +224,24 @@ def _rho(gamma, K, c):
     return 4.0 * c**2 * (gamma + K) ** 3 / (27.0 * gamma**2)
 
 
+@pytest.mark.parametrize("variant", ["default", "lookahead"])  # D9's safety row is that of its look-ahead barrier
 @pytest.mark.parametrize("yield_path_speed", [False, True])
 @pytest.mark.parametrize("seed", range(6))
-def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_path_speed):
+def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_path_speed, variant):
     """D7: along sdot = sigma, pdot = alpha_v, pdot_a = vhat_a, the safety barrier obeys
     its row exactly as an inequality, d/dt(eta_a^2/2) <= gamma_a eta_a^2 (1 - |eta_a|/c_a)
     - deltahat r(|G_1,a|), the tracking barrier its own up to the reported slack, and the
     sum leaves Step 1 a residual R <= rho_e + rho_a + 2 eps_r deltahat + slack |row_e|,
     so that k_p V_p' <= -k_p (K_e eta_e^2 + K_a eta_a^2 + deltahat r(|G_1|)) + k_p rho':
     the form V' <= -kappa V + rho of Theorem 5.1."""
-    ctrl = dataclasses.replace(VARIANTS["default"], yield_path_speed=yield_path_speed)
+    ctrl = dataclasses.replace(VARIANTS[variant], yield_path_speed=yield_path_speed)
     n_att = 1 + seed % 3  # one, two or three attackers: one safety row for their sum
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
-    vo = st.observer.v_a_hat
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    vo, vp = st.observer.v_a_hat, st.v_a_pred
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
     va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
-    _, terms_dot = jax.jvp(
-        lambda s_, p_, q: barrier.barrier_terms(KN.mission, s_, p_, q), (st.s, plant.p, p_a), (sf.sigma, sf.alpha_v, va_hat)
-    )
-    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a)  # (1 + N, N, 3)
+    _, terms_dot = terms_and_rate(ctrl, st.s, plant.p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
+    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a, vp, ctrl.lookahead)  # (1 + N, N, 3)
     G1_safe = jnp.sum(G1[1:], axis=0)  # the safety row's: of sum_i eta_a,i^2/2
     (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
     dh = np.asarray(st.delta_hat)
@@ -238,7 +256,7 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + g_s_col + EPS_R**2))
     slack = float(sf.slack) * row_e
     assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r_e + slack + 1e-10
-    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat))
+    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp))
     # the robust terms of the rows bound those of Step 1 within 2 eps_r per attacker
     bound = _rho(g_e, GAINS.K_e, c_e) + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
     assert R <= bound + 1e-10, (R, bound)

@@ -580,6 +580,7 @@ def simulate(
     """
     if check:
         check_feasible(scenario)
+        controller.check_initial(scenario)
     t0 = time.perf_counter()
     compiled = _solve_jit.lower(scenario, controller).compile()
     compile_time = time.perf_counter() - t0

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from quadguard.control.lookahead import LookAhead
 from quadguard.scenario.spec import Mission
 
 Scalar = Float[Array, ""]
@@ -75,11 +76,42 @@ def eta_a(d_a: Scalar, Omega_a: Scalar) -> Scalar:
     return 1.0 / (d_a - Omega_a)
 
 
-def barrier_terms(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Float[Array, " 1+N"]:
+def safety_distance(
+    mission: Mission,
+    s: Scalar,
+    p: Vec3,
+    p_a: Float[Array, "N 3"],
+    v_a: Float[Array, "N 3"],
+    lookahead: LookAhead,
+    geo: Geometry | None = None,
+) -> Float[Array, " N"]:
+    """D9's distance of each attacker (:class:`~quadguard.control.lookahead.LookAhead`),
+    with the attacker's velocity ``v_a`` taken relative to the vehicle flying the path at
+    its reference velocity ``a0 = (dp_d/ds) v_d(s, d_a)``. A function of
+    ``(s, p, p_a, v_a)`` only, like V_p, so Step 1 keeps its form; ``<= d_a``."""
+    p_a = jnp.reshape(p_a, (-1, 3))
+    geo = geometry(mission, s, p, p_a) if geo is None else geo
+    a0 = jax.jacfwd(mission.path, argnums=0)(s, geo.d_a) * mission.speed(s, geo.d_a)
+    return lookahead.distance(p - p_a, jnp.reshape(v_a, (-1, 3)) - a0, geo.Omega_a)
+
+
+def barrier_terms(
+    mission: Mission,
+    s: Scalar,
+    p: Vec3,
+    p_a: Float[Array, "N 3"],
+    v_a: Float[Array, "N 3"] | None = None,
+    lookahead: LookAhead | None = None,
+) -> Float[Array, " 1+N"]:
     """The terms of eq (15), ``(eta_e^2/2, eta_a,1^2/2, ..., eta_a,N^2/2)``: tracking,
-    then safety, one per attacker."""
+    then safety, one per attacker.
+
+    With an attacker velocity ``v_a`` and a ``lookahead`` (D9), each safety term is that
+    of the look-ahead distance, ``eta_a,i = 1/(d_p,i - Omega_a,i(s))`` with ``d_p`` of
+    :func:`safety_distance`; the tracking term is unchanged."""
     geo = geometry(mission, s, p, p_a)
-    return jnp.concatenate([(0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2)[None], 0.5 * eta_a(geo.d_a, geo.Omega_a) ** 2])
+    d_safe = geo.d_a if lookahead is None else safety_distance(mission, s, p, p_a, v_a, lookahead, geo)
+    return jnp.concatenate([(0.5 * eta_e(geo.d_e, geo.Omega_H, mission.eps) ** 2)[None], 0.5 * eta_a(d_safe, geo.Omega_a) ** 2])
 
 
 def composite_barrier(mission: Mission, s: Scalar, p: Vec3, p_a: Float[Array, "N 3"]) -> Scalar:

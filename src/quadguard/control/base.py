@@ -67,6 +67,12 @@ class AbstractController(eqx.Module):
     ) -> ControlOutput:
         """The control law at time t; ``p_a`` holds the measured attacker positions, one row each."""
 
+    def check_initial(self, scenario: Scenario) -> None:
+        """Raise :class:`~quadguard.scenario.spec.InfeasibleScenarioError` if this
+        controller's own barriers are not admissible at t = 0 (beyond the scenario's
+        constraints, which :func:`~quadguard.scenario.spec.check_feasible` checks).
+        Nothing to check by default."""
+
 
 # --- what every controller shares: the attitude stage and the filter start ----------
 

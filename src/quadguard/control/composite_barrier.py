@@ -59,7 +59,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from quadguard.control.attitude import AttitudeLoop, AttitudeState, robust_gain
-from quadguard.control.barrier import BarrierGradients, barrier_gradients, barrier_terms, eta_a, eta_e, geometry
+from quadguard.control.barrier import (
+    BarrierGradients,
+    barrier_gradients,
+    barrier_terms,
+    eta_a,
+    eta_e,
+    geometry,
+    safety_distance,
+)
 from quadguard.control.base import (
     AbstractController,
     ControlOutput,
@@ -67,6 +75,7 @@ from quadguard.control.base import (
     start_command_filter,
 )
 from quadguard.control.disturbance import DisturbanceObserver
+from quadguard.control.lookahead import LookAhead
 from quadguard.control.observer import AttackerObserver, ObserverState
 from quadguard.control.qp import project_rows
 from quadguard.model.rigid_body import E_Z, PlantState
@@ -87,6 +96,7 @@ class CompositeBarrierState(eqx.Module):
     attitude: AttitudeState
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
     zeta_d: Vec3 | None = None  # disturbance observer (D8): dhat = zeta_d + L v; None without it
+    v_a_pred: Float[Array, "N 3"] | None = None  # D9: the attacker velocity the prediction flies on
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -160,12 +170,18 @@ class CompositeBarrier(AbstractController):
     yield_path_speed: bool = eqx.field(static=True, default=False)
     observer: AttackerObserver = AttackerObserver()
     disturbance: DisturbanceObserver | None = DisturbanceObserver()
+    lookahead: LookAhead | None = None
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
         if self.attacker_velocity not in ("rbf", "observer"):
             raise ValueError(
                 f"CompositeBarrier.attacker_velocity must be 'rbf' or 'observer'; got {self.attacker_velocity!r}"
+            )
+        if self.lookahead is not None and (self.step1 != "rows" or self.attacker_velocity != "observer"):
+            raise ValueError(
+                "CompositeBarrier.lookahead (D9) needs step1='rows' and attacker_velocity='observer' "
+                "(its filter runs on the observer's estimate); pass lookahead=None otherwise"
             )
 
     name: ClassVar[str] = "composite_barrier"
@@ -181,18 +197,21 @@ class CompositeBarrier(AbstractController):
             attacker_velocity="rbf",
             step1="composite",
             disturbance=None,
+            lookahead=None,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
     @classmethod
     def regularised(cls) -> CompositeBarrier:
         """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
-        return cls(barrier_weight=1.0, attacker_velocity="rbf", step1="composite", disturbance=None, attitude=AttitudeLoop())
+        return cls(
+            barrier_weight=1.0, attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, attitude=AttitudeLoop()
+        )
 
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(attacker_velocity="rbf", step1="composite", disturbance=None)
+        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None)
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
@@ -200,13 +219,19 @@ class CompositeBarrier(AbstractController):
         return cls(disturbance=None)
 
     @classmethod
+    def with_lookahead(cls) -> CompositeBarrier:
+        """D1-D9: the default with D9, the look-ahead safety barrier (not the default: docs/deviations.md)."""
+        return cls(lookahead=LookAhead())
+
+    @classmethod
     def variants(cls) -> dict[str, CompositeBarrier]:
         """The named variants, by name (``quadguard run --variant NAME``)."""
         return {
             "default": cls(),
+            "lookahead": cls.with_lookahead(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
-            "observer": cls(step1="composite", disturbance=None),
+            "observer": cls(step1="composite", disturbance=None, lookahead=None),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }
@@ -217,6 +242,11 @@ class CompositeBarrier(AbstractController):
             if ctrl == self:
                 return name
         return "custom"
+
+    @property
+    def predicts(self) -> bool:
+        """D9 is on: the safety barrier is that of the look-ahead distance."""
+        return self.lookahead is not None
 
     def k_p(self, knowledge: Knowledge) -> Scalar:
         """The weight k_p of V_p in V = k_p V_p + V_v + V_s (deviation D4).
@@ -247,6 +277,7 @@ class CompositeBarrier(AbstractController):
         W_hat: Float[Array, "N n 3"],
         delta_hat: Float[Array, " N"],
         v_a_obs: Float[Array, "N 3"] | None = None,
+        v_a_pred: Float[Array, "N 3"] | None = None,
     ) -> StabilisingFunction:
         """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1.
 
@@ -255,18 +286,31 @@ class CompositeBarrier(AbstractController):
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
+        va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_a_obs)
+        predicting = self.predicts
+        known = jnp.zeros(2)  # D9: each row's rate along the prediction filter, known exactly
         if self.step1 == "rows":  # the two rows' barriers (tracking; safety), their gradients and sums
-            per_barrier, terms = jax.jacrev(lambda *a: (_row_barriers(barrier_terms(*a)),) * 2, argnums=(1, 2, 3), has_aux=True)(
-                mission, s, p, p_a
+            def rows_fn(s_, p_, pa_, vp_):
+                b = _row_barriers(barrier_terms(mission, s_, p_, pa_, vp_, self.lookahead))
+                return b, b
+
+            per_barrier, terms = jax.jacrev(rows_fn, argnums=(0, 1, 2, 3) if predicting else (0, 1, 2), has_aux=True)(
+                s, p, p_a, v_a_pred if predicting else None
             )
+            if predicting:
+                *per_barrier, J_vp = per_barrier
+                vp_dot = self.lookahead(v_a_pred, va_hat)
+                known = J_vp.reshape(2, -1) @ vp_dot.ravel()
             J_s, J_p, J_pa = per_barrier
             bg = BarrierGradients(V_p=jnp.sum(terms), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0))
         else:
             bg = barrier_gradients(mission, s, p, p_a)
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
-        e_a = eta_a(geo.d_a, geo.Omega_a)
+        if predicting:
+            e_a = eta_a(safety_distance(mission, s, p, p_a, v_a_pred, self.lookahead, geo), geo.Omega_a)
+        else:
+            e_a = eta_a(geo.d_a, geo.Omega_a)
         v_d = mission.speed(s, geo.d_a)
-        va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_a_obs)
         N = (
             -gains.K_e * e_e**2
             - gains.K_a * jnp.sum(e_a**2)
@@ -282,7 +326,7 @@ class CompositeBarrier(AbstractController):
             alpha_v = self._d1(a0, bg.G_2, N)
             sigma, slack = v_d, jnp.zeros(())
         else:
-            alpha_v, sigma, slack = self._rows(knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0)
+            alpha_v, sigma, slack = self._rows(knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known)
         return StabilisingFunction(
             alpha_v=alpha_v,
             sigma=sigma,
@@ -301,7 +345,7 @@ class CompositeBarrier(AbstractController):
         (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18))."""
         return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2)
 
-    def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0):
+    def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
 
             min  |alpha - alpha_e|^2 + w^2 (sigma - v_d)^2 + delta^2
@@ -335,7 +379,7 @@ class CompositeBarrier(AbstractController):
         # sum_i deltahat_i r(|G_1,ji|): each attacker's robust term in each row
         G_1_blocks = G_1.reshape(2, -1, 3)
         robust = jnp.stack([delta_hat @ robust_gain(jnp.sum(G_1_blocks[j] ** 2, axis=1), eps_r) for j in range(2)])
-        comp = G_1 @ va_hat.ravel() - robust
+        comp = G_1 @ va_hat.ravel() - robust - known
         alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0])
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.yield_path_speed:
@@ -354,6 +398,27 @@ class CompositeBarrier(AbstractController):
 
     # --- interface ----------------------------------------------------------------
 
+    def check_initial(self, scenario: Scenario) -> None:
+        """D9's look-ahead barrier must start admissible: ``d_p(0) > Omega_a`` for every
+        attacker, with the prediction's velocity at its start (zero)."""
+        if not self.predicts:
+            return
+        from quadguard.scenario.spec import InfeasibleScenarioError
+
+        ic, mission = scenario.initial, scenario.mission
+        p_a = jnp.reshape(jnp.asarray(scenario.p_a0, dtype=jnp.float64), (-1, 3))
+        p, s = jnp.asarray(ic.p0, dtype=jnp.float64), jnp.asarray(ic.s0, dtype=jnp.float64)
+        geo = geometry(mission, s, p, p_a)
+        d_p = safety_distance(mission, s, p, p_a, self.lookahead.init(p_a.shape[0]), self.lookahead, geo)
+        margin = d_p - geo.Omega_a
+        for i, h in enumerate(margin.tolist()):
+            if not h > 0:
+                raise InfeasibleScenarioError(
+                    f"scenario '{scenario.name}': the look-ahead safety barrier (D9) starts violated for attacker {i + 1}: "
+                    f"d_p - Omega_a = {h:.4g} m at t = 0 (the vehicle's path runs into it); start further away, "
+                    "or run without the look-ahead (--variant default)"
+                )
+
     def init(self, scenario: Scenario) -> CompositeBarrierState:
         ic = scenario.initial
         n, n_att = scenario.design.rbf.n, scenario.n_attackers
@@ -367,6 +432,7 @@ class CompositeBarrier(AbstractController):
             attitude=self.attitude.init(ic.Theta0, ic.rho_J_hat0, ic.mu_J_hat0),
             observer=self.observer.init(scenario.p_a0) if self.attacker_velocity == "observer" else None,
             zeta_d=None if self.disturbance is None else self.disturbance.init(ic.v0),
+            v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
         )
         return start_command_filter(self, scenario, state)
 
@@ -387,15 +453,17 @@ class CompositeBarrier(AbstractController):
         observing = self.attacker_velocity == "observer"
         v_obs = state.observer.v_a_hat if observing else None
 
-        def ref_fn(s_, p_, pa_, W_, dh_, vo_):
-            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_)
+        v_pred = state.v_a_pred
+
+        def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_):
+            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_)
             return (sf.alpha_v, sf.sigma), sf
 
         # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v; the same of
         # the path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a).
         ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
             ref_fn, argnums=(0, 1, 2), has_aux=True
-        )(s, p, p_a, W_hat, delta_hat, v_obs)
+        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred)
         n_att = p_a.shape[0]
         H_a = -dalpha_dpa  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
         alpha_v, sigma = sf.alpha_v, sf.sigma
@@ -432,10 +500,11 @@ class CompositeBarrier(AbstractController):
 
         # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat' (+ the observer's
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
+        vp_dot = self.lookahead(v_pred, va_hat) if self.predicts else None
         _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
-            lambda W_, dh_, vo_: ref_fn(s, p, p_a, W_, dh_, vo_)[0],
-            (W_hat, delta_hat, v_obs),
-            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None),
+            lambda W_, dh_, vo_, vp_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_)[0],
+            (W_hat, delta_hat, v_obs, v_pred),
+            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None, vp_dot),
         )
 
         # Control law (24)
@@ -484,6 +553,7 @@ class CompositeBarrier(AbstractController):
             attitude=att.state_dot,
             observer=obs_dot,
             zeta_d=zeta_d_dot,
+            v_a_pred=vp_dot,
         )
         signals = {
             "eta_e": sf.eta_e,
