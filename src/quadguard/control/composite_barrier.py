@@ -46,7 +46,12 @@ Variants (docs/deviations.md argues each):
   safety row is hard and whose tracking row yields to it; sigma, the path-speed
   reference, replaces v_d in ``z_s`` and (27) (with ``v_d,s``, ``v_d,da e_a`` read as
   the partials of sigma, exactly as above). Signal ``tracking_slack`` says when and by
-  how much the tube was given up to safety.
+  how much the tube was given up to safety. With D8, the disturbance observer of
+  :mod:`quadguard.control.disturbance` (``CompositeBarrier.rows()`` is D1-D7 without it).
+* ``CompositeBarrier.with_lookahead()`` (``lookahead``) - the default plus D9: the safety
+  barrier on the look-ahead distance of :mod:`quadguard.control.lookahead` (the
+  predicted miss distance), which asks for the sideways escape a head-on encounter
+  needs; opt-in (docs/deviations.md, D9).
 """
 
 from __future__ import annotations
@@ -282,7 +287,10 @@ class CompositeBarrier(AbstractController):
         """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1.
 
         The attacker-velocity estimate is the network's ``What^T B_a(p - p_a)`` (the
-        paper), or the observer's ``v_a_obs`` (D6)."""
+        paper), or the observer's ``v_a_obs`` (D6). Under D9 the safety barrier is that
+        of the look-ahead distance, a function of the filtered estimate ``v_a_pred``
+        too; each row then carries its exact rate along the filter,
+        ``(d row / d v_a_pred) v_a_pred'``, on its known side."""
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r = design.position, design.eps_r
         geo = geometry(mission, s, p, p_a)
@@ -352,6 +360,7 @@ class CompositeBarrier(AbstractController):
             s.t. G_2,e^T alpha + g_s,e sigma <= b_e + delta |(G_2,e, g_s,e / w)|   (tube, soft)
                  G_2,a^T alpha + g_s,a sigma <= b_a                              (safety, hard)
             b_i = gamma_i eta_i^2 (1 - |eta_i| / c_i) + G_1,i^T vhat_a - deltahat r(|G_1,i|)
+                  (- (d row_i / d vhat_p) vhat_p' under D9: ``known``)
 
         with (g_s,i, G_2,i, -G_1,i) the gradients of eta_i^2/2, alpha_e the D1 law on the
         tracking barrier alone and w = |dp_d/ds|, so that sigma is weighed in m/s.
