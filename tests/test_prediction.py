@@ -95,3 +95,8 @@ def test_a_start_inside_the_look_ahead_barrier_is_refused_with_the_numbers():
         CompositeBarrier.with_lookahead().check_initial(sc)
     CompositeBarrier().check_initial(sc)
     assert dataclasses.replace(CompositeBarrier.with_lookahead(), lookahead=None) == CompositeBarrier()
+    # a sweep flags the same start as infeasible for the look-ahead variant only (traceably)
+    from quadguard.study.sweep.batch import initial_margins
+
+    assert not bool(jax.jit(lambda c: initial_margins(sc, c)["feasible"])(CompositeBarrier.with_lookahead()))
+    assert bool(initial_margins(sc, CompositeBarrier())["feasible"])

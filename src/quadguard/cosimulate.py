@@ -120,7 +120,8 @@ def simulate_rotorpy(
         controller: any quadguard controller.
         aero: RotorPy's aerodynamics (drag, rotor drag, inflow, translational lift); with
             a ``[wind]`` table, the turbulence is the wind they see.
-        check: refuse an infeasible start (:func:`~quadguard.scenario.spec.check_feasible`).
+        check: refuse an infeasible start (:func:`~quadguard.scenario.spec.check_feasible`, and the controller's own
+            ``check_initial``).
         rtol, atol: RotorPy's integrator (DOP853) tolerances.
     """
     if scenario.control.rate_hz is None:
@@ -131,6 +132,7 @@ def simulate_rotorpy(
     check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing, scenario.wind)
     if check:
         check_feasible(scenario)
+        controller.check_initial(scenario)
     scenario = with_rotorpy_rotors(scenario)
     vehicle, params = rp.make_vehicle(scenario.plant, aero=aero, rtol=rtol, atol=atol)
     T = scenario.control.period

@@ -67,11 +67,17 @@ class AbstractController(eqx.Module):
     ) -> ControlOutput:
         """The control law at time t; ``p_a`` holds the measured attacker positions, one row each."""
 
+    def initial_barrier_margins(self, scenario: Scenario) -> Float[Array, " N"] | None:
+        """The margins of this controller's own barriers at t = 0, one per attacker, all
+        positive where it may start (beyond the scenario's constraints, which
+        :func:`~quadguard.scenario.spec.check_feasible` checks). Traceable, so that a
+        sweep flags an inadmissible draw as it flags an infeasible one. ``None``: no
+        barrier of its own (the default)."""
+        return None
+
     def check_initial(self, scenario: Scenario) -> None:
-        """Raise :class:`~quadguard.scenario.spec.InfeasibleScenarioError` if this
-        controller's own barriers are not admissible at t = 0 (beyond the scenario's
-        constraints, which :func:`~quadguard.scenario.spec.check_feasible` checks).
-        Nothing to check by default."""
+        """Raise :class:`~quadguard.scenario.spec.InfeasibleScenarioError` if
+        :meth:`initial_barrier_margins` is not positive; nothing to check by default."""
 
 
 # --- what every controller shares: the attitude stage and the filter start ----------

@@ -83,6 +83,7 @@ from quadguard.control.disturbance import DisturbanceObserver
 from quadguard.control.lookahead import LookAhead
 from quadguard.control.observer import AttackerObserver, ObserverState
 from quadguard.control.qp import project_rows
+from quadguard.errors import InfeasibleScenarioError
 from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.scenario.spec import Knowledge, Scenario, initial_path_speed
 
@@ -407,20 +408,22 @@ class CompositeBarrier(AbstractController):
 
     # --- interface ----------------------------------------------------------------
 
-    def check_initial(self, scenario: Scenario) -> None:
-        """D9's look-ahead barrier must start admissible: ``d_p(0) > Omega_a`` for every
-        attacker, with the prediction's velocity at its start (zero)."""
+    def initial_barrier_margins(self, scenario: Scenario) -> Float[Array, " N"] | None:
+        """D9's look-ahead barrier at t = 0, ``d_p(0) - Omega_a`` for each attacker, with
+        the prediction's velocity at its start (zero); ``None`` without D9."""
         if not self.predicts:
-            return
-        from quadguard.scenario.spec import InfeasibleScenarioError
-
+            return None
         ic, mission = scenario.initial, scenario.mission
-        p_a = jnp.reshape(jnp.asarray(scenario.p_a0, dtype=jnp.float64), (-1, 3))
-        p, s = jnp.asarray(ic.p0, dtype=jnp.float64), jnp.asarray(ic.s0, dtype=jnp.float64)
-        geo = geometry(mission, s, p, p_a)
-        d_p = safety_distance(mission, s, p, p_a, self.lookahead.init(p_a.shape[0]), self.lookahead, geo)
-        margin = d_p - geo.Omega_a
-        for i, h in enumerate(margin.tolist()):
+        p_a = jnp.reshape(scenario.p_a0, (-1, 3))
+        geo = geometry(mission, ic.s0, ic.p0, p_a)
+        return safety_distance(mission, ic.s0, ic.p0, p_a, self.lookahead.init(p_a.shape[0]), self.lookahead, geo) - geo.Omega_a
+
+    def check_initial(self, scenario: Scenario) -> None:
+        """D9's look-ahead barrier must start admissible (:meth:`initial_barrier_margins`)."""
+        margins = self.initial_barrier_margins(scenario)
+        if margins is None:
+            return
+        for i, h in enumerate(jnp.asarray(margins).tolist()):
             if not h > 0:
                 raise InfeasibleScenarioError(
                     f"scenario '{scenario.name}': the look-ahead safety barrier (D9) starts violated for attacker {i + 1}: "

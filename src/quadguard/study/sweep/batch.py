@@ -56,9 +56,11 @@ METRICS = {
 }
 
 
-def initial_margins(scenario: Scenario) -> dict[str, jax.Array]:
-    """The t = 0 constraint figures of :func:`quadguard.scenario.spec.feasibility`, traceable
-    (so a batch can flag infeasible draws instead of raising)."""
+def initial_margins(scenario: Scenario, controller: AbstractController) -> dict[str, jax.Array]:
+    """The t = 0 constraint figures of :func:`quadguard.scenario.spec.feasibility`, and
+    the controller's own barriers at t = 0 (``initial_barrier_margins``, the check
+    ``simulate`` makes with ``check_initial``), traceable (so a batch can flag infeasible
+    draws instead of raising)."""
     ic, mission = scenario.initial, scenario.mission
     geo = geometry(mission, ic.s0, ic.p0, scenario.p_a0)
     feasible = (
@@ -67,6 +69,9 @@ def initial_margins(scenario: Scenario) -> dict[str, jax.Array]:
         & (geo.Omega_H > 2 * mission.eps)
         & (geo.d_e < geo.Omega_H)
     )
+    own = controller.initial_barrier_margins(scenario)
+    if own is not None:
+        feasible = feasible & jnp.all(own > 0)
     return {"d0_a": jnp.min(geo.d_a), "d0_e": geo.d_e, "feasible": feasible}
 
 
@@ -177,7 +182,7 @@ def run_metrics(values, base: Scenario, controller: AbstractController, specs: t
     scenario = with_run_noise(apply_all(base, specs, values), run_index)
     raw = solve(scenario, controller)
     out = reduce_solution(scenario, controller, raw)
-    out.update(initial_margins(scenario))
+    out.update(initial_margins(scenario, controller))
     return out
 
 
