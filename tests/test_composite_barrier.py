@@ -178,8 +178,20 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
     return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * jnp.sum(sf.eta_a**2) + jnp.sum(delta_hat * rows_r(sf.G_1))
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("seed,n_attackers", [(0, 1), (1, 1), (2, 1), (3, 2), (4, 2), (5, 3)])
+#: every variant with one attacker (three random states); several attackers for the law
+#: as printed, the default and D9: the per-attacker sums are one code path for every
+#: variant (each case is a compilation of its own, the suite's largest cost)
+IDENTITY_CASES = [(v, seed, 1) for v in VARIANTS for seed in (0, 1, 2)] + [
+    ("printed", 3, 2),
+    ("default", 3, 2),
+    ("default", 4, 2),
+    ("default", 5, 3),
+    ("lookahead", 3, 2),
+    ("lookahead", 5, 3),
+]
+
+
+@pytest.mark.parametrize("variant,seed,n_attackers", IDENTITY_CASES)
 def test_step1_step2_timing_law_identity(variant, seed, n_attackers):
     """The identity of the module docstring, with one (deltahat_i, What_i) and one
     eta_a,i per attacker: every attacker's terms sum."""

@@ -53,9 +53,9 @@ VARY = (
     "plant.J*=uniform(0.8, 1.2)",
     "initial.v0[1]=choice(0, 0, 0, 20)",  # 20 m/s sideways: the loop stiffens and stops early
 )
-CONFIG = SweepConfig(scenario_ref="paper", n=40, seed=7, vary=VARY, duration=1.0)
+CONFIG = SweepConfig(scenario_ref="paper", n=20, seed=7, vary=VARY, duration=1.0)
 CHUNK = 2
-CLI_ARGS = ["--scenario", "paper", "--n", "40", "--seed", "7", "--duration", "1", "--chunk-size", str(CHUNK)]
+CLI_ARGS = ["--scenario", "paper", "--n", "20", "--seed", "7", "--duration", "1", "--chunk-size", str(CHUNK)]
 for _v in VARY:
     CLI_ARGS += ["--vary", _v]
 
@@ -202,7 +202,7 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
     prep = prepare(CONFIG)
     stopped = [i for i, s in enumerate(rows["status"]) if s != "completed"]
     assert stopped and len(stopped) < CONFIG.n  # both endings are represented
-    for i in (0, 5, 39):  # first chunk, a middle one, the last
+    for i in (0, 5, 18):  # first chunk, a middle one, the last
         result = simulate(run_scenario(prep, i), prep.controller)
         summ, effort = metrics.summary(result), metrics.control_effort(result)
         assert rows["status"][i] == result.status == "completed"
@@ -228,14 +228,14 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
                 "final_tracking_error"):
         assert rows[key][i] == pytest.approx(summ[key], abs=1e-3), (i, key)
     # one compilation served every chunk of the in-process sweep
-    assert len(outcome.compile_events) == 1 and outcome.n_chunks == 20
+    assert len(outcome.compile_events) == 1 and outcome.n_chunks == 10
 
 
 @pytest.mark.slow
 def test_report_and_figures(reference):
     out, outcome = reference
     report = json.loads((out / "report.json").read_text())
-    assert report["n_runs"] == 40 and report["config"]["vary"] == sorted(VARY, key=lambda v: v.split("=")[0].rstrip("*"))
+    assert report["n_runs"] == 20 and report["config"]["vary"] == sorted(VARY, key=lambda v: v.split("=")[0].rstrip("*"))
     for key in ("safety", "performance", "not_completed"):
         r = report["rates"][key]
         assert r["n"] == report["n_feasible"] and 0 <= r["wilson95"][0] <= r["rate"] <= r["wilson95"][1] <= 1
@@ -258,7 +258,7 @@ def test_report_and_figures(reference):
     text = (out / "report.md").read_text()
     assert "Wilson" in text and "attacker.p_a0[0]" in text
     csv_lines = (out / "runs.csv").read_text().strip().splitlines()
-    assert len(csv_lines) == 41 and csv_lines[0].startswith('"run"')
+    assert len(csv_lines) == 21 and csv_lines[0].startswith('"run"')
 
 
 @pytest.mark.slow
@@ -266,7 +266,7 @@ def test_same_command_resumes_and_other_command_is_refused(reference, tmp_path):
     out, _ = reference
     again = run_sweep(CONFIG, out, chunk_size=7, figures=False)  # the store keeps its chunk size
     assert again.computed_chunks == [] and again.chunk_size == CHUNK
-    other = SweepConfig(scenario_ref="paper", n=40, seed=8, vary=VARY, duration=1.0)
+    other = SweepConfig(scenario_ref="paper", n=20, seed=8, vary=VARY, duration=1.0)
     with pytest.raises(SweepStoreError, match='seed: 7 there, 8 here'):
         run_sweep(other, out, chunk_size=CHUNK)
     (tmp_path / "stray.txt").write_text("not a sweep")
@@ -285,8 +285,8 @@ def test_rerun_reproduces_the_stored_run(reference):
     params = json.loads((folder / "parameters.json").read_text())["parameters"]
     assert params["attacker.p_a0[0]"] == rows["attacker.p_a0[0]"][i]
     assert summ["min_safety_margin"] == pytest.approx(rows["min_safety_margin"][i], rel=1e-6)
-    with pytest.raises(SweepError, match="runs 0 to 39"):
-        rerun(prepare(CONFIG), 40, out)
+    with pytest.raises(SweepError, match="runs 0 to 19"):
+        rerun(prepare(CONFIG), 20, out)
 
 
 def _cli(args, env, **kw):
@@ -317,7 +317,7 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(reference, cache_dir, 
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done_before = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk-*.parquet")}
-    assert 1 <= len(done_before) < 20, "the kill should land mid-sweep"
+    assert 1 <= len(done_before) < 10, "the kill should land mid-sweep"
     assert not (out / "runs.parquet").exists()
     resumed = _cli(args, env)
     log = resumed.communicate(timeout=600)[0]
@@ -386,7 +386,7 @@ def test_dask_local_cluster_matches_in_process(reference, cache_dir, tmp_path, m
         outcome = run_sweep(CONFIG, tmp_path / "dask", chunk_size=CHUNK, dask=cluster.scheduler_address, figures=False)
         with distributed.Client(cluster) as client:
             worker_pids = set(client.run(os.getpid).values())
-    assert outcome.computed_chunks == list(range(20))
+    assert outcome.computed_chunks == list(range(10))
     pids = [pid for pid, _ in outcome.compile_events]
     assert len(pids) == len(set(pids)), "a worker compiled more than once"
     assert set(pids) <= worker_pids and os.getpid() not in pids

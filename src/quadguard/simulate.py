@@ -160,7 +160,11 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
 
     def thrust_reversed(t, y, args, **kwargs):
         # u_3 > 0 is the domain of the attitude extraction (57)-(59); a boolean event (at
-        # the end of the step where it turns over: u_3 can swing through 0 in microseconds)
+        # the end of the step where it turns over: u_3 can swing through 0 in microseconds).
+        # diffrax's event root find linearises every condition in t; a boolean one has no
+        # derivative, and stop_gradient keeps that linearisation from tracing the JVP of the
+        # whole controller (a third of the closed loop's trace time, for nothing)
+        t, y = jax.lax.stop_gradient((t, y))
         return controller(t, y.plant, y.p_a, y.controller, scenario.knowledge).u[2] <= 0.0
 
     def nonfinite(t, y, args, **kwargs):
