@@ -134,10 +134,11 @@ def bench_compile(tmp: Path, env: dict, duration: float, tag: str = "") -> dict:
     return res
 
 
-def rhs_eval_us(sc, ctrl, n_eval: int) -> float:
+def rhs_eval_us(sc, ctrl, n_eval: int, repeats: int = 5) -> float:
     """One closed-loop right-hand side evaluation, in us, timed inside a compiled loop
     (no dispatch overhead): an explicit-Euler chain, each evaluation depending on the
-    previous one, so XLA can neither hoist nor skip any of them."""
+    previous one, so XLA can neither hoist nor skip any of them. The best of
+    ``repeats`` timings: one timing alone was noisy enough to put N = 2 above N = 4."""
     import equinox as eqx
     import jax
 
@@ -153,9 +154,12 @@ def rhs_eval_us(sc, ctrl, n_eval: int) -> float:
 
     y0 = initial_state(sc, ctrl)
     jax.block_until_ready(many(y0))
-    t = time.perf_counter()
-    jax.block_until_ready(many(y0))
-    return (time.perf_counter() - t) / n_eval * 1e6
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(many(y0))
+        best = min(best, time.perf_counter() - t)
+    return best / n_eval * 1e6
 
 
 def bench_profile(duration: float, repeats: int = 3) -> dict:

@@ -9,6 +9,7 @@ subprocesses and the Dask workers read).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -35,6 +36,7 @@ from quadguard.study.sweep.runner import (
     rerun,
     run_scenario,
     run_sweep,
+    simulate_run,
 )
 from quadguard.study.sweep.params import (
     SweepSpecError,
@@ -404,6 +406,27 @@ def test_cli_reports_bad_input_on_one_line(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     with pytest.raises(QuadguardError):
         SweepConfig(scenario_ref="paper", seed=-1)
+
+
+def test_step_budget_is_part_of_the_identity_and_checked(tmp_path, capsys):
+    from quadguard.cli import main
+
+    budget = dataclasses.replace(CONFIG, max_steps=3000)
+    prep = prepare(budget)
+    assert prep.scenario.solver.max_steps == 3000 and prep.identity["max_steps"] == 3000
+    assert "max_steps" not in prepare(CONFIG).identity  # stores made without a budget keep their identity
+    assert prep.identity_hash != prepare(CONFIG).identity_hash
+    code = main(["sweep", "--out", str(tmp_path / "z"), "--n", "3", "--max-steps", "0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--max-steps must be a whole number >= 1" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_run_past_its_step_budget_stops_and_says_so():
+    prep = prepare(dataclasses.replace(CONFIG, duration=0.5, max_steps=5))
+    result = simulate_run(prep, 0)
+    assert result.status == "max_steps_reached" and 0.0 < result.t[-1] < 0.5
+    assert result.num_steps == 5
 
 
 def test_scenario_file_sweep_table_adds_specs(tmp_path):

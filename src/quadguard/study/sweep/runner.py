@@ -65,6 +65,11 @@ class SweepConfig:
         duration: horizon override, s (``None``: the scenario's).
         rate_hz: sampled-data control at this rate (``None``: the scenario's).
         observer_bandwidth: the attacker observer's bandwidth, rad/s (``None``: the controller's).
+        max_steps: each run's solver-step budget (``None``: the scenario's). A run that
+            needs more stops as ``max_steps_reached``, counted as not completed. A chunk
+            runs in lockstep, as long as its slowest run, so one run that grinds (a
+            controller fighting itself at a wall) sets the cost of all of them: the budget
+            bounds that.
     """
 
     scenario_ref: str
@@ -76,12 +81,15 @@ class SweepConfig:
     duration: float | None = None
     rate_hz: float | None = None
     observer_bandwidth: float | None = None
+    max_steps: int | None = None
 
     def __post_init__(self):
         if not (isinstance(self.n, int) and self.n >= 1):
             raise SweepError(f"--n must be a whole number >= 1; got {self.n!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise SweepError(f"--seed must be a whole number >= 0; got {self.seed!r}")
+        if self.max_steps is not None and not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise SweepError(f"--max-steps must be a whole number >= 1; got {self.max_steps!r}")
 
 
 def _scenario_file(ref: str) -> Path | None:
@@ -120,7 +128,7 @@ class Prepared:
             "vary": [s.text for s in self.specs],
         } | ({"rate_hz": float(self.scenario.control.rate_hz)} if self.scenario.control.rate_hz is not None else {}) | (
             {"observer_bandwidth": self.config.observer_bandwidth} if self.config.observer_bandwidth is not None else {}
-        )
+        ) | ({"max_steps": self.config.max_steps} if self.config.max_steps is not None else {})
 
     @property
     def identity_hash(self) -> str:
@@ -169,6 +177,8 @@ def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
     if scenario_text is None:
         scenario_text = _scenario_text(config.scenario_ref)
     scenario = _load_scenario(config.scenario_ref, config.duration, scenario_text, config.rate_hz)
+    if config.max_steps is not None:
+        scenario = dataclasses.replace(scenario, solver=dataclasses.replace(scenario.solver, max_steps=config.max_steps))
     controller = make_controller(config.controller, config.variant, config.observer_bandwidth)
     specs = sorted((parse_vary(scenario, v) for v in config.vary), key=lambda s: s.path)
     check_unique(specs)
@@ -702,6 +712,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
         duration=args.duration,
         rate_hz=args.rate_hz,
         observer_bandwidth=args.observer_bandwidth,
+        max_steps=args.max_steps,
     )
     return config, {"memory": args.memory, "chunk_size": args.chunk_size}
 
@@ -777,6 +788,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--vary", action="append", metavar="PATH=DIST", help="a parameter and its distribution (repeatable)")
     p.add_argument("--memory", default=DEFAULT_MEMORY, help=f"memory budget of one chunk, e.g. 4GB (default {DEFAULT_MEMORY})")
     p.add_argument("--chunk-size", dest="chunk_size", type=int, default=None, help="runs per chunk (overrides --memory)")
+    p.add_argument(
+        "--max-steps", dest="max_steps", type=int, default=None, metavar="N",
+        help="each run's solver-step budget; a run that needs more stops as max_steps_reached (default: the scenario's)",
+    )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
