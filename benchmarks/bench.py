@@ -24,7 +24,8 @@ speed):
 * ``paper_run_steps`` - the solver steps of the 20-s paper run (the controller's cost,
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
-  paper's full 20-s horizon in a fresh process, with its violation rates.
+  paper's full 20-s horizon in a fresh process, with its violation rates, in chunks of 64
+  with a step budget of 6,000 per run (``T20_OPTIONS``).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
 Prints a table and writes the same numbers, the machine description and notes to
@@ -274,8 +275,15 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: floa
     return out
 
 
+#: the 20-s sweep's execution options: chunks of 64 and a step budget of 6,000 per run (3.7 times the
+#: paper run's 1,611). Without them one chunk of 553 runs had not finished after 17 min: a chunk
+#: runs as long as its slowest run (docs/sweeps.md, "Execution")
+T20_OPTIONS = ("--chunk-size", "64", "--max-steps", "6000")
+
+
 def bench_sweep_cli(
-    tmp: Path, env: dict, horizon: float, n: int, tag: str = "", scenario: str = "paper", vary: tuple = VARY
+    tmp: Path, env: dict, horizon: float, n: int, tag: str = "", scenario: str = "paper", vary: tuple = VARY,
+    options: tuple = (),
 ) -> dict:
     """The whole `quadguard sweep` command in a fresh process with a cold cache."""
     cache = tmp / f"cache-sweep{tag}"
@@ -285,6 +293,7 @@ def bench_sweep_cli(
             "--out", str(out), "--quiet"]
     for v in vary:
         args += ["--vary", v]
+    args += list(options)
     child = run_child(cli(*args), env)
     if child["rc"] != 0:
         raise SystemExit(f"quadguard sweep failed:\n{child['tail']}")
@@ -297,6 +306,7 @@ def bench_sweep_cli(
         "timing": report.get("timing"),
         "rates": {k: v["rate"] for k, v in report["rates"].items()},
         "status_counts": report["status_counts"],
+        "options": list(options),
     }
 
 
@@ -387,7 +397,7 @@ def main(argv=None) -> int:
         s1000_T20 = None
         if not args.skip_sweep_T20:
             print(f"sweep of {n_sweep} runs (CLI) at the full {duration:g}-s horizon ...", flush=True)
-            s1000_T20 = bench_sweep_cli(tmp, env, duration, n_sweep, tag="-T20")
+            s1000_T20 = bench_sweep_cli(tmp, env, duration, n_sweep, tag="-T20", options=T20_OPTIONS)
         s1000_vehicle = None
         if not args.skip_sweep_T20:
             print(f"sweep of {n_sweep} runs of examples/paper-vehicle.toml (200 Hz, rotors, wind, noise) ...", flush=True)
