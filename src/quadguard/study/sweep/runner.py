@@ -88,8 +88,9 @@ class SweepConfig:
             raise SweepError(f"--n must be a whole number >= 1; got {self.n!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise SweepError(f"--seed must be a whole number >= 0; got {self.seed!r}")
-        if self.max_steps is not None and not (isinstance(self.max_steps, int) and self.max_steps >= 1):
-            raise SweepError(f"--max-steps must be a whole number >= 1; got {self.max_steps!r}")
+        # the bound of a scenario file's [solver] max_steps (quadguard.scenario.file)
+        if self.max_steps is not None and not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= 100_000_000):
+            raise SweepError(f"--max-steps must be a whole number >= 1 and <= 10^8; got {self.max_steps!r}")
 
 
 def _scenario_file(ref: str) -> Path | None:
