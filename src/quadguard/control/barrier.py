@@ -197,7 +197,9 @@ def safety_margins(geo: Geometry) -> Float[Array, " N"]:
     return geo.d_a - geo.Omega_a
 
 
-def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.0, n: int = 401) -> Scalar:
+def admissible_margin(
+    mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.0, n: int = 401, inflation: Scalar = 0.0
+) -> Scalar:
     """How much room the constraints leave at one instant, whatever the vehicle does:
     ``max_p min(d_a - Omega_a, Omega_H - d_e, d_e - eps)`` over positions ``p``, for the
     path parameter ``s`` and the attacker at ``p_a``. Negative: no position satisfies
@@ -216,6 +218,11 @@ def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.
     With several attackers the search runs along the ray from each attacker through
     ``p_d`` and keeps every attacker's safety margin; the largest value found is a
     certified lower bound of the room (no longer the exact maximum).
+
+    ``inflation`` (m) is an uncertainty in the attackers' positions: each distance is
+    taken ``inflation`` shorter, which is the worst case over a ball of that radius
+    about each ``p_a`` (``Omega_H`` grows with ``d_a`` where the funnel is
+    environment-aware, as on the paper's).
     """
     p_a = jnp.reshape(p_a, (-1, 3))
     n_att = p_a.shape[0]
@@ -231,7 +238,7 @@ def admissible_margin(mission: Mission, s: Scalar, p_a: Vec3, r_max: float = 20.
             length = jnp.linalg.norm(ray)
             u = jnp.where(length > 0, ray / jnp.where(length > 0, length, 1.0), jnp.array([1.0, 0.0, 0.0]))
             d = jnp.linalg.norm(p_d + r_ * u - p_a, axis=-1)
-            return d.at[i].set(length + r_)
+            return jnp.maximum(d.at[i].set(length + r_) - inflation, 1e-6)
 
         d_a = distances(jnp.full(n_att, 10.0))
         for _ in range(3):

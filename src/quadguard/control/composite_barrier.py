@@ -80,6 +80,7 @@ from quadguard.control.base import (
     start_command_filter,
 )
 from quadguard.control.disturbance import DisturbanceObserver
+from quadguard.control.governor import PathSpeedGovernor
 from quadguard.control.lookahead import LookAhead
 from quadguard.control.observer import AttackerObserver, ObserverState
 from quadguard.control.qp import project_rows
@@ -103,6 +104,7 @@ class CompositeBarrierState(eqx.Module):
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
     zeta_d: Vec3 | None = None  # disturbance observer (D8): dhat = zeta_d + L v; None without it
     v_a_pred: Float[Array, "N 3"] | None = None  # D9: the attacker velocity the prediction flies on
+    g_gov: Scalar | None = None  # D10: the path-speed governor's factor on v_d; None without it
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -177,6 +179,7 @@ class CompositeBarrier(AbstractController):
     observer: AttackerObserver = AttackerObserver()
     disturbance: DisturbanceObserver | None = DisturbanceObserver()
     lookahead: LookAhead | None = None
+    governor: PathSpeedGovernor | None = None
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
@@ -188,6 +191,11 @@ class CompositeBarrier(AbstractController):
             raise ValueError(
                 "CompositeBarrier.lookahead (D9) needs step1='rows' and attacker_velocity='observer' "
                 "(its filter runs on the observer's estimate); pass lookahead=None otherwise"
+            )
+        if self.governor is not None and self.attacker_velocity != "observer":
+            raise ValueError(
+                "CompositeBarrier.governor (D10) needs attacker_velocity='observer' "
+                "(its prediction flies on the observer's estimate); pass governor=None otherwise"
             )
 
     name: ClassVar[str] = "composite_barrier"
@@ -235,6 +243,7 @@ class CompositeBarrier(AbstractController):
         return {
             "default": cls(),
             "lookahead": cls.with_lookahead(),
+            "governed": cls(governor=PathSpeedGovernor()),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
             "observer": cls(step1="composite", disturbance=None, lookahead=None),
@@ -284,6 +293,7 @@ class CompositeBarrier(AbstractController):
         delta_hat: Float[Array, " N"],
         v_a_obs: Float[Array, "N 3"] | None = None,
         v_a_pred: Float[Array, "N 3"] | None = None,
+        g_gov: Scalar | None = None,
     ) -> StabilisingFunction:
         """alpha_v(s, p, p_a, What, deltahat): eq (18), or its regularised form D1.
 
@@ -320,6 +330,8 @@ class CompositeBarrier(AbstractController):
         else:
             e_a = eta_a(geo.d_a, geo.Omega_a)
         v_d = mission.speed(s, geo.d_a)
+        if g_gov is not None:  # D10: the governed path speed g v_d
+            v_d = g_gov * v_d
         N = (
             -gains.K_e * e_e**2
             - gains.K_a * jnp.sum(e_a**2)
@@ -445,6 +457,7 @@ class CompositeBarrier(AbstractController):
             observer=self.observer.init(scenario.p_a0) if self.attacker_velocity == "observer" else None,
             zeta_d=None if self.disturbance is None else self.disturbance.init(ic.v0),
             v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
+            g_gov=None if self.governor is None else self.governor.init(),
         )
         return start_command_filter(self, scenario, state)
 
@@ -467,15 +480,18 @@ class CompositeBarrier(AbstractController):
 
         v_pred = state.v_a_pred
 
-        def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_):
-            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_)
+        governed = self.governor is not None
+        g_gov = state.g_gov
+
+        def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_, g_):
+            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_, g_)
             return (sf.alpha_v, sf.sigma), sf
 
         # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v; the same of
         # the path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a).
         ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
             ref_fn, argnums=(0, 1, 2), has_aux=True
-        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred)
+        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred, g_gov)
         n_att = p_a.shape[0]
         H_a = -dalpha_dpa  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
         alpha_v, sigma = sf.alpha_v, sf.sigma
@@ -513,10 +529,15 @@ class CompositeBarrier(AbstractController):
         # (d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat' (+ the observer's
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
         vp_dot = self.lookahead(v_pred, va_hat) if self.predicts else None
+        if governed:  # D10: g' from the room predicted where s would stop
+            room = self.governor.room(mission, s, sdot, p_a, v_obs)
+            g_dot = self.governor(g_gov, room)
+        else:
+            room, g_dot = None, None
         _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
-            lambda W_, dh_, vo_, vp_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_)[0],
-            (W_hat, delta_hat, v_obs, v_pred),
-            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None, vp_dot),
+            lambda W_, dh_, vo_, vp_, g_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_, g_)[0],
+            (W_hat, delta_hat, v_obs, v_pred, g_gov),
+            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None, vp_dot, g_dot),
         )
 
         # Control law (24)
@@ -566,6 +587,7 @@ class CompositeBarrier(AbstractController):
             observer=obs_dot,
             zeta_d=zeta_d_dot,
             v_a_pred=vp_dot,
+            g_gov=g_dot,
         )
         signals = {
             "eta_e": sf.eta_e,
@@ -584,6 +606,7 @@ class CompositeBarrier(AbstractController):
             "mu_m_hat": state.mu_m_hat,
             "va_hat": va_hat,
             **({} if self.disturbance is None else {"d_hat": d_hat}),
+            **({} if not governed else {"governor_g": g_gov, "governor_room": room}),
             **att.signals,
         }
         return ControlOutput(
