@@ -31,6 +31,7 @@ from quadguard.control import barrier
 from quadguard.control.attitude import robust_gain
 from quadguard.control import CompositeBarrier, CompositeBarrierState
 from quadguard.control.observer import ObserverState
+from quadguard.control.governor import GovernorState
 from quadguard.model.rigid_body import E_Z, PlantState
 
 SC = scenarios.paper()
@@ -97,6 +98,9 @@ def random_state(seed, controller, n_attackers=1):
         state = eqx.tree_at(
             lambda st: st.v_a_pred, state, jnp.asarray(r.normal(size=(N, 3))), is_leaf=lambda x: x is None
         )
+    if controller.governor is not None:  # D10: an arbitrary governor factor in (0, 1)
+        gov = GovernorState(g=jnp.asarray(r.uniform(0.05, 1.0)), v_a_f=jnp.asarray(r.normal(size=(N, 3))))
+        state = eqx.tree_at(lambda st: st.governor, state, gov, is_leaf=lambda x: x is None)
     return plant, p_a, state, pa_dot, N1
 
 
@@ -105,8 +109,8 @@ def rows_r(x):
     return robust_gain(jnp.sum(x**2, axis=-1), EPS_R)
 
 
-def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None, vp=None):
-    sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo, vp)
+def lyapunov_sum(controller, s, sdot, p, v, p_a, W, dh, vo=None, vp=None, gg=None):
+    sf = controller.stabilising_function(KN, s, p, p_a, W, dh, vo, vp, gg)
     z_v = v - sf.alpha_v
     z_s = sdot - sf.sigma  # sigma = v_d(s, d_a) as printed; D7's path-speed reference
     return controller.k_p(KN) * sf.V_p + 0.5 * z_v @ z_v + 0.5 * z_s**2
@@ -124,12 +128,14 @@ def _identity_sides(ctrl, plant, p_a, st, pa_dot, N1):
         vo = st.observer.v_a_hat
         primals, tangents = primals + (vo,), tangents + (dst.observer.v_a_hat,)
     vp = st.v_a_pred
-    if vp is not None:  # D9: the predicted attacker velocity is a filter state with a known rate
-        primals, tangents = primals + (vp,), tangents + (dst.v_a_pred,)
+    primals, tangents = primals + (vp,), tangents + (None if vp is None else dst.v_a_pred,)
+    gg = None if st.governor is None else st.governor.g  # D10: the governor's factor is a state with a known rate
+    if gg is not None:
+        primals, tangents = primals + (gg,), tangents + (dst.governor.g,)
     _, lhs = jax.jvp(lambda *a: lyapunov_sum(ctrl, *a), primals, tangents)
 
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
-    ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo, vp)  # noqa: E731
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp, gg)
+    ref = lambda q: ctrl.stabilising_function(KN, st.s, plant.p, q, st.W_hat, st.delta_hat, vo, vp, gg)  # noqa: E731
     H_a = -jax.jacfwd(lambda q: ref(q).alpha_v)(p_a)  # (3, N, 3)
     sig_pa = jax.jacfwd(lambda q: ref(q).sigma)(p_a)  # (N, 3); = -v_d,da e_a as printed
     z_v = plant.v - sf.alpha_v

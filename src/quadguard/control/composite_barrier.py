@@ -80,7 +80,7 @@ from quadguard.control.base import (
     start_command_filter,
 )
 from quadguard.control.disturbance import DisturbanceObserver
-from quadguard.control.governor import PathSpeedGovernor
+from quadguard.control.governor import GovernorState, PathSpeedGovernor
 from quadguard.control.lookahead import LookAhead
 from quadguard.control.observer import AttackerObserver, ObserverState
 from quadguard.control.qp import project_rows
@@ -104,7 +104,7 @@ class CompositeBarrierState(eqx.Module):
     observer: ObserverState | None = None  # attacker observer (D6), None with the RBF estimate
     zeta_d: Vec3 | None = None  # disturbance observer (D8): dhat = zeta_d + L v; None without it
     v_a_pred: Float[Array, "N 3"] | None = None  # D9: the attacker velocity the prediction flies on
-    g_gov: Scalar | None = None  # D10: the path-speed governor's factor on v_d; None without it
+    governor: GovernorState | None = None  # D10: the path-speed governor (its factor g on v_d); None without it
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -457,7 +457,7 @@ class CompositeBarrier(AbstractController):
             observer=self.observer.init(scenario.p_a0) if self.attacker_velocity == "observer" else None,
             zeta_d=None if self.disturbance is None else self.disturbance.init(ic.v0),
             v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
-            g_gov=None if self.governor is None else self.governor.init(),
+            governor=None if self.governor is None else self.governor.init(n_att),
         )
         return start_command_filter(self, scenario, state)
 
@@ -481,7 +481,7 @@ class CompositeBarrier(AbstractController):
         v_pred = state.v_a_pred
 
         governed = self.governor is not None
-        g_gov = state.g_gov
+        g_gov = None if state.governor is None else state.governor.g
 
         def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_, g_):
             sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_, g_)
@@ -530,10 +530,10 @@ class CompositeBarrier(AbstractController):
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
         vp_dot = self.lookahead(v_pred, va_hat) if self.predicts else None
         if governed:  # D10: g' from the room predicted where s would stop
-            room = self.governor.room(mission, s, sdot, p_a, v_obs)
-            g_dot = self.governor(g_gov, room)
+            gov_dot, room = self.governor(state.governor, mission, s, sdot, p_a, v_obs)
+            g_dot = gov_dot.g
         else:
-            room, g_dot = None, None
+            gov_dot, room, g_dot = None, None, None
         _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
             lambda W_, dh_, vo_, vp_, g_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_, g_)[0],
             (W_hat, delta_hat, v_obs, v_pred, g_gov),
@@ -587,7 +587,7 @@ class CompositeBarrier(AbstractController):
             observer=obs_dot,
             zeta_d=zeta_d_dot,
             v_a_pred=vp_dot,
-            g_gov=g_dot,
+            governor=gov_dot,
         )
         signals = {
             "eta_e": sf.eta_e,

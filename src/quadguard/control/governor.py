@@ -11,28 +11,32 @@ controller's own choice, and it is the one lever that moves the room: ``Omega_H`
 
 The governor scales the path-speed reference by a state ``g`` in ``[0, 1]``::
 
-    v_d,g = g v_d(s, d_a),       g' = (phi(R*) - g) / T_g
+    v_d,g = g v_d(s, d_a),     g' = (phi(R*) - g) / T,     v_a,f' = lambda (vhat_a - v_a,f)
 
-where ``R*`` is the room (:func:`~quadguard.control.barrier.admissible_margin`) that
-would be left if s stopped now, at ``s + T_g sdot`` (where it stops, as ``g`` falls
-with time constant ``T_g``), at the attacker's predicted closest approach:
+with ``T = T_g`` while g falls and ``T_r`` while it rises, and ``R*`` the room
+(:func:`~quadguard.control.barrier.admissible_margin`) that would be left if s stopped
+now, over the attackers' predicted track:
 
-* each attacker flies on the observer's velocity estimate ``vhat_a`` (D6), from the
-  measured position, for ``tau_i = clip((p_d - p_a,i)^T vhat_a,i / |vhat_a,i|^2, 0, T)``,
-  the time to its closest approach to the path point;
-* ``R* = min(R(s_g, p_a), R(s_g, p_a + tau vhat_a))``: the room now, and at the
-  encounter;
-* ``phi(R) = smoothstep((R - R_0) / w)``: 0 below the reserve ``R_0``, 1 above
+* s would stop at ``s_g = s + T_g sdot`` (the distance a first-order fall of g at T_g
+  leaves it to run);
+* each attacker flies straight on ``v_a,f``, the observer's estimate (D6) filtered at
+  ``lambda``: its mean velocity, not its weave, at ``tau_k = k T_h / (K - 1)``,
+  ``k = 0 .. K - 1``;
+* the attacker may be elsewhere: an attacker whose velocity turns at up to ``a`` m/s^2
+  is within ``a tau^2 / 2`` of that point, so every distance is taken that much
+  shorter (``admissible_margin``'s ``inflation``);
+* ``R* = min_k R(s_g, p_a + tau_k v_a,f; a tau_k^2 / 2)`` and
+  ``phi(R) = smoothstep((R - R_0) / w)``: 0 below the reserve ``R_0``, 1 above
   ``R_0 + w``.
 
 It is a reference governor in the sense of Gilbert and Kolmanovsky: holding s is the
-fallback whose safety it checks (at fixed s the room changes only with the attacker),
-and it lets s advance only while the hold point keeps room. It never retreats s
-(``g >= 0``), which is what made the reactive governor of docs/sweeps.md give the tube
-up. ``g`` is a controller state with the known rate ``g'``, so ``v_d,g`` and its
-derivatives along the flow are exact, and Steps 1-2 keep their form with ``v_d,g`` in
-place of ``v_d``: the room enters only through ``g'`` and is never differentiated (it is
-a maximum over a grid).
+fallback it checks, and it lets s advance only while the point where s would stop keeps
+room over the predicted encounter. It never retreats s (``g >= 0``), which is what made
+the reactive governor of docs/sweeps.md give the tube up. ``g`` is a controller state
+with the known rate ``g'``, so ``v_d,g`` and its derivatives along the flow are exact,
+and Steps 1-2 keep their form with ``v_d,g`` in place of ``v_d`` (the closed-loop
+identity holds with it to round-off). The room enters only through ``g'`` and is never
+differentiated: it is a maximum over a grid.
 """
 
 from __future__ import annotations
@@ -48,6 +52,11 @@ from quadguard.scenario.spec import Mission
 Scalar = Float[Array, ""]
 
 
+class GovernorState(eqx.Module):
+    g: Scalar  # the factor on v_d, in [0, 1]
+    v_a_f: Float[Array, "N 3"]  # the attacker velocity the prediction flies on: vhat_a filtered at lambda
+
+
 def smoothstep(x: Scalar) -> Scalar:
     """``3 x^2 - 2 x^3`` on ``[0, 1]``, 0 below and 1 above: C^1."""
     x = jnp.clip(x, 0.0, 1.0)
@@ -60,16 +69,20 @@ class PathSpeedGovernor(eqx.Module):
         falls to it.
     width: ``w``, m: s runs at the full path speed while the predicted room is at least
         ``R_0 + w``.
-    time_constant: ``T_g``, s: of ``g``'s first-order response.
+    time_constant: ``T_g``, s: of ``g``'s first-order response when it falls.
+    recovery: ``T_r``, s: the same when it rises (slower: a danger predicted once is
+        not forgotten at the first better prediction).
     horizon: ``T``, s: the furthest ahead a closest approach is looked for.
     r_max, n: the room's search along the ray (:func:`admissible_margin`): ``n`` points
         in ``[0, r_max]`` m.
     """
 
-    reserve: float = eqx.field(static=True, default=0.2)
-    width: float = eqx.field(static=True, default=0.3)
-    time_constant: float = eqx.field(static=True, default=1.0)
+    reserve: float = eqx.field(static=True, default=0.1)
+    width: float = eqx.field(static=True, default=0.2)
+    time_constant: float = eqx.field(static=True, default=0.5)
+    recovery: float = eqx.field(static=True, default=2.0)
     horizon: float = eqx.field(static=True, default=6.0)
+    bandwidth: float = eqx.field(static=True, default=1.0)
     acceleration: float = eqx.field(static=True, default=0.4)
     r_max: float = eqx.field(static=True, default=10.0)
     n: int = eqx.field(static=True, default=101)
@@ -78,7 +91,7 @@ class PathSpeedGovernor(eqx.Module):
     def __check_init__(self):
         if not self.acceleration >= 0:
             raise ValueError(f"PathSpeedGovernor.acceleration must be >= 0; got {self.acceleration!r}")
-        for name in ("width", "time_constant", "horizon", "r_max"):
+        for name in ("width", "time_constant", "recovery", "horizon", "bandwidth", "r_max"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"PathSpeedGovernor.{name} must be positive; got {value!r}")
@@ -88,9 +101,10 @@ class PathSpeedGovernor(eqx.Module):
             if not getattr(self, name) >= 2:
                 raise ValueError(f"PathSpeedGovernor.{name} must be >= 2; got {getattr(self, name)!r}")
 
-    def init(self) -> Scalar:
-        """``g(0) = 1``: the path speed as the mission asks."""
-        return jnp.ones(())
+    def init(self, n_attackers: int) -> GovernorState:
+        """``g(0) = 1`` (the path speed as the mission asks), and the filtered attacker
+        velocity at zero, as the observer's."""
+        return GovernorState(g=jnp.ones(()), v_a_f=jnp.zeros((n_attackers, 3)))
 
     def track(self, p_a: Float[Array, "N 3"], v_a_hat: Float[Array, "N 3"]) -> Float[Array, "K N 3"]:
         """The attackers' predicted positions at ``tau_k = k T / (K - 1)``, flying on the
@@ -110,6 +124,10 @@ class PathSpeedGovernor(eqx.Module):
         )
         return jnp.min(rooms)
 
-    def __call__(self, g: Scalar, room: Scalar) -> Scalar:
-        """``g' = (phi(R*) - g) / T_g``."""
-        return (smoothstep((room - self.reserve) / self.width) - g) / self.time_constant
+    def __call__(self, state: GovernorState, mission: Mission, s, sdot, p_a, v_a_hat) -> tuple[GovernorState, Scalar]:
+        """The state's rate, ``g' = (phi(R*) - g) / T`` (``T_g`` falling, ``T_r`` rising)
+        and ``v_a_f' = lambda (vhat_a - v_a_f)``; and the room ``R*``."""
+        room = self.room(mission, s, sdot, p_a, state.v_a_f)
+        change = smoothstep((room - self.reserve) / self.width) - state.g
+        g_dot = change / jnp.where(change < 0.0, self.time_constant, self.recovery)
+        return GovernorState(g=g_dot, v_a_f=self.bandwidth * (jnp.reshape(v_a_hat, (-1, 3)) - state.v_a_f)), room
