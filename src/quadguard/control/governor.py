@@ -87,6 +87,7 @@ class PathSpeedGovernor(eqx.Module):
     r_max: float = eqx.field(static=True, default=10.0)
     n: int = eqx.field(static=True, default=101)
     n_tau: int = eqx.field(static=True, default=13)
+    go_or_wait: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not self.acceleration >= 0:
@@ -112,22 +113,36 @@ class PathSpeedGovernor(eqx.Module):
         taus = jnp.linspace(0.0, self.horizon, self.n_tau)
         return p_a[None] + taus[:, None, None] * v_a_hat[None]
 
-    def room(self, mission: Mission, s, sdot, p_a, v_a_hat) -> Scalar:
+    def room(self, mission: Mission, s, sdot, p_a, v_a_hat, v_go=None) -> Scalar:
         """``R*``: the least room left over the predicted track if s stopped at
-        ``s + T_g sdot``."""
+        ``s + T_g sdot`` (or, given ``v_go``, if it went on at that path speed)."""
         p_a, v_a_hat = jnp.reshape(p_a, (-1, 3)), jnp.reshape(v_a_hat, (-1, 3))
-        s_g = s + self.time_constant * jnp.maximum(sdot, 0.0)
         taus = jnp.linspace(0.0, self.horizon, self.n_tau)
+        if v_go is None:
+            s_k = jnp.full_like(taus, s + self.time_constant * jnp.maximum(sdot, 0.0))
+        else:
+            s_k = s + v_go * taus
         spread = 0.5 * self.acceleration * taus**2  # where an attacker accelerating at up to a may be instead
-        rooms = jax.vmap(lambda pa, rho: admissible_margin(mission, s_g, pa, self.r_max, self.n, rho))(
-            self.track(p_a, v_a_hat), spread
+        rooms = jax.vmap(lambda s_, pa, rho: admissible_margin(mission, s_, pa, self.r_max, self.n, rho))(
+            s_k, self.track(p_a, v_a_hat), spread
         )
         return jnp.min(rooms)
 
-    def __call__(self, state: GovernorState, mission: Mission, s, sdot, p_a, v_a_hat) -> tuple[GovernorState, Scalar]:
-        """The state's rate, ``g' = (phi(R*) - g) / T`` (``T_g`` falling, ``T_r`` rising)
-        and ``v_a_f' = lambda (vhat_a - v_a_f)``; and the room ``R*``."""
+    def __call__(
+        self, state: GovernorState, mission: Mission, s, sdot, p_a, v_a_hat, v_d=None
+    ) -> tuple[GovernorState, Scalar]:
+        """The state's rate, ``g' = (phi - g) / T`` (``T_g`` falling, ``T_r`` rising)
+        and ``v_a_f' = lambda (vhat_a - v_a_f)``; and the room ``R*`` of holding.
+
+        With ``go_or_wait`` (and the mission's ``v_d``) the target is
+        ``1 - (1 - phi(R_go)) phi(R_hold)``: hold only where going on at v_d would leave
+        no room and holding would; where neither would, go on (holding too late keeps
+        the path point in the attacker's way)."""
         room = self.room(mission, s, sdot, p_a, state.v_a_f)
-        change = smoothstep((room - self.reserve) / self.width) - state.g
+        target = smoothstep((room - self.reserve) / self.width)
+        if self.go_or_wait and v_d is not None:
+            going = smoothstep((self.room(mission, s, sdot, p_a, state.v_a_f, v_d) - self.reserve) / self.width)
+            target = 1.0 - (1.0 - going) * target
+        change = target - state.g
         g_dot = change / jnp.where(change < 0.0, self.time_constant, self.recovery)
         return GovernorState(g=g_dot, v_a_f=self.bandwidth * (jnp.reshape(v_a_hat, (-1, 3)) - state.v_a_f)), room
