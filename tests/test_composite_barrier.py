@@ -184,10 +184,11 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
     return Vp_dot + GAINS.K_e * sf.eta_e**2 + GAINS.K_a * jnp.sum(sf.eta_a**2) + jnp.sum(delta_hat * rows_r(sf.G_1))
 
 
-#: every variant with one attacker (three random states); several attackers for the law
+#: every variant with one attacker (three random states; two for D10, whose factor g
+#: enters only as a scale of v_d); several attackers for the law
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
-IDENTITY_CASES = [(v, seed, 1) for v in VARIANTS for seed in (0, 1, 2)] + [
+IDENTITY_CASES = [(v, seed, 1) for v in VARIANTS for seed in ((0, 1) if v == "governed" else (0, 1, 2))] + [
     ("printed", 3, 2),
     ("default", 3, 2),
     ("default", 4, 2),

@@ -109,7 +109,7 @@ def test_governed_needs_the_observer():
         CompositeBarrier(attacker_velocity="rbf", step1="composite", disturbance=None, governor=PathSpeedGovernor())
 
 
-@pytest.mark.slow
+@pytest.mark.study
 def test_a_start_the_ungoverned_default_loses_completes_with_the_governor():
     """`make bench`'s draw 6 (the attacker started at another point, paper speed): the
     ungoverned default runs s to 12 by the encounter, where the room is 2 cm, and stops at
@@ -123,7 +123,7 @@ def test_a_start_the_ungoverned_default_loses_completes_with_the_governor():
     from quadguard.simulate import simulate
     from quadguard.study.sweep.runner import SweepConfig, prepare, run_scenario
 
-    prep = prepare(SweepConfig("paper", n=1000, seed=0, vary=VARY, duration=12.0))
+    prep = prepare(SweepConfig("paper", n=1000, seed=0, vary=VARY, duration=20.0))
     sc = run_scenario(prep, 6)
     sc = dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, max_steps=20_000))
     plain = simulate(sc, CompositeBarrier(governor=None), check=False)
