@@ -30,11 +30,15 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "multi"
 
 # the golden values' keys: "default" was D1-D7 then, the `rows` variant now (D8 came later)
 @pytest.mark.parametrize("variant,golden_key", [("rows", "default"), ("weighted", "weighted")])
-def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant, golden_key):
+def test_one_attacker_right_hand_side_is_the_one_attacker_code_to_the_ulp(variant, golden_key):
     """The jitted closed-loop right-hand side of the paper scenario, at its initial state
-    and at a perturbed one, equals bit for bit what the one-attacker code (commit
-    2340ba9, before attackers became a list) computed: the generalisation adds no
-    rounding to N = 1. (A whole adaptive run agrees to ~1e-10 m, not bitwise: XLA fuses
+    and at a perturbed one, equals what the one-attacker code (commit 2340ba9, before
+    attackers became a list) computed, to 4 ulp: the generalisation adds no rounding to
+    N = 1 beyond the host's own. On the machine the values were made on (an Intel Xeon)
+    the two agree bit for bit. XLA's CPU backend chooses its vector width and where it
+    contracts a multiply-add by the host's instruction set, so on another CPU single ulps
+    move: on an AMD EPYC (2026-12-18), 7 of the 96 elements of `rows` by up to 1.5 ulp,
+    and 2 of the 78 of `weighted`. (A whole adaptive run agrees to ~1e-10 m: XLA fuses
     the solver loop's graph differently, which moves single ulps in the first steps.)"""
     sc = scenarios.paper()
     ctrl = make_controller("composite_barrier", variant)
@@ -47,7 +51,10 @@ def test_one_attacker_right_hand_side_is_bitwise_the_one_attacker_code(variant, 
     y1 = jax.tree_util.tree_map(lambda x: x + 0.0123 * jnp.cos(jnp.arange(x.size).reshape(x.shape) + 1.0), y0)
     for tag, y in (("dy0", y0), ("dy1", y1)):
         for i, leaf in enumerate(jax.tree_util.tree_leaves(f(y))):
-            np.testing.assert_array_equal(np.asarray(leaf).ravel(), golden[f"{golden_key}-{tag}-{i}"])
+            want = golden[f"{golden_key}-{tag}-{i}"]
+            got = np.asarray(leaf).ravel()
+            ulps = np.abs(got - want) / (np.finfo(np.float64).eps * np.maximum(np.abs(want), 1.0))
+            assert np.all(ulps <= 4.0), f"leaf {i} ({tag}) differs by {ulps.max():.1f} ulp"
 
 
 def test_nearest_distance_is_a_smooth_lower_bound_of_the_minimum():

@@ -483,15 +483,19 @@ class CompositeBarrier(AbstractController):
         governed = self.governor is not None
         g_gov = None if state.governor is None else state.governor.g
 
-        def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_, g_):
-            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_, g_)
+        # D10's factor joins the arguments only when it is on, so that without it the
+        # traced graph is the one before D10 (bit for bit: test_multi_attacker.py)
+        gov_args = (g_gov,) if governed else ()
+
+        def ref_fn(s_, p_, pa_, W_, dh_, vo_, vp_, *g_):
+            sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_, *g_)
             return (sf.alpha_v, sf.sigma), sf
 
         # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v; the same of
         # the path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a).
         ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
             ref_fn, argnums=(0, 1, 2), has_aux=True
-        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred, g_gov)
+        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred, *gov_args)
         n_att = p_a.shape[0]
         H_a = -dalpha_dpa  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
         alpha_v, sigma = sf.alpha_v, sf.sigma
@@ -536,9 +540,9 @@ class CompositeBarrier(AbstractController):
         else:
             gov_dot, room, g_dot = None, None, None
         _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
-            lambda W_, dh_, vo_, vp_, g_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_, g_)[0],
-            (W_hat, delta_hat, v_obs, v_pred, g_gov),
-            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None, vp_dot, g_dot),
+            lambda W_, dh_, vo_, vp_, *g_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_, *g_)[0],
+            (W_hat, delta_hat, v_obs, v_pred, *gov_args),
+            (W_dot, delta_dot, obs_dot.v_a_hat if observing else None, vp_dot, *((g_dot,) if governed else ())),
         )
 
         # Control law (24)
