@@ -1,5 +1,5 @@
-"""D10, the path-speed governor (quadguard.control.governor): its room is a certified,
-conservative bound; its factor g falls where the predicted room is short and rises where
+"""D10, the path-speed governor (quadguard.control.governor): its room never grows with
+the inflation, and inflating is moving the attacker nearer along the ray; its factor g falls where the predicted room is short and rises where
 it is not, and stays in [0, 1]; it scales the path-speed reference and nothing else; and
 on a start-perturbed paper run that the ungoverned default loses at the tube's wall, it
 holds s back and the run completes (docs/deviations.md, D10)."""

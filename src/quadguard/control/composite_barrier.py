@@ -534,8 +534,7 @@ class CompositeBarrier(AbstractController):
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
         vp_dot = self.lookahead(v_pred, va_hat) if self.predicts else None
         if governed:  # D10: g' from the room predicted where s would stop
-            v_d_mission = mission.speed(s, jnp.linalg.norm(p - p_a, axis=-1))
-            gov_dot, room = self.governor(state.governor, mission, s, sdot, p_a, v_obs, v_d_mission)
+            gov_dot, room = self.governor(state.governor, mission, s, sdot, p_a, v_obs, v_d)  # v_d: the mission's
             g_dot = gov_dot.g
         else:
             gov_dot, room, g_dot = None, None, None

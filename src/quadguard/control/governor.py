@@ -107,17 +107,20 @@ class PathSpeedGovernor(eqx.Module):
         velocity at zero, as the observer's."""
         return GovernorState(g=jnp.ones(()), v_a_f=jnp.zeros((n_attackers, 3)))
 
-    def track(self, p_a: Float[Array, "N 3"], v_a_hat: Float[Array, "N 3"]) -> Float[Array, "K N 3"]:
-        """The attackers' predicted positions at ``tau_k = k T / (K - 1)``, flying on the
-        observer's estimate: ``p_a + tau_k vhat_a``."""
-        taus = jnp.linspace(0.0, self.horizon, self.n_tau)
-        return p_a[None] + taus[:, None, None] * v_a_hat[None]
+    def taus(self) -> Float[Array, " K"]:
+        """The prediction's times, ``tau_k = k T / (K - 1)``."""
+        return jnp.linspace(0.0, self.horizon, self.n_tau)
+
+    def track(self, p_a: Float[Array, "N 3"], v_a: Float[Array, "N 3"]) -> Float[Array, "K N 3"]:
+        """The attackers' predicted positions at the times :meth:`taus`, flying straight
+        on ``v_a`` (the filtered estimate): ``p_a + tau_k v_a``."""
+        return p_a[None] + self.taus()[:, None, None] * v_a[None]
 
     def room(self, mission: Mission, s, sdot, p_a, v_a_hat, v_go=None) -> Scalar:
         """``R*``: the least room left over the predicted track if s stopped at
         ``s + T_g sdot`` (or, given ``v_go``, if it went on at that path speed)."""
         p_a, v_a_hat = jnp.reshape(p_a, (-1, 3)), jnp.reshape(v_a_hat, (-1, 3))
-        taus = jnp.linspace(0.0, self.horizon, self.n_tau)
+        taus = self.taus()
         if v_go is None:
             s_k = jnp.full_like(taus, s + self.time_constant * jnp.maximum(sdot, 0.0))
         else:
