@@ -625,6 +625,7 @@ def test_short_closed_loop_runs_and_the_observer_converges(short_run, paper):
     assert np.max(S["ctrl_cbf_residual"]) < 1e-9
 
 
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_batches_under_vmap_like_m1(paper, short_run):
     sc2 = eqx.tree_at(lambda s: s.attackers[0].p_a0, paper, jnp.array([1.5, -0.5, 8.0]))
     arrays1, static = eqx.partition(paper, eqx.is_array)

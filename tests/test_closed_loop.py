@@ -26,6 +26,7 @@ def paper_summary(paper_run):
     return metrics.summary(paper_run)
 
 
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_default_tolerances_match_a_100x_tighter_run(paper_run):
     """Speed never comes from accuracy: the default solver settings (the ones every
     benchmark uses) reproduce the paper run of a 100 times tighter integration to 1e-3 m

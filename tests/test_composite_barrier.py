@@ -99,7 +99,11 @@ def random_state(seed, controller, n_attackers=1):
             lambda st: st.v_a_pred, state, jnp.asarray(r.normal(size=(N, 3))), is_leaf=lambda x: x is None
         )
     if controller.governor is not None:  # D10: an arbitrary governor factor in (0, 1)
-        gov = GovernorState(g=jnp.asarray(r.uniform(0.05, 1.0)), v_a_f=jnp.asarray(r.normal(size=(N, 3))))
+        gov = GovernorState(
+            g=jnp.asarray(r.uniform(0.05, 1.0)),
+            v_a_f=jnp.asarray(r.normal(size=(N, 3))),
+            misalignment=jnp.asarray(r.uniform(0.0, 0.05, size=N)),  # the pursuit gate partly open
+        )
         state = eqx.tree_at(lambda st: st.governor, state, gov, is_leaf=lambda x: x is None)
     return plant, p_a, state, pa_dot, N1
 
@@ -189,12 +193,13 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
 IDENTITY_CASES = [(v, seed, 1) for v in VARIANTS for seed in ((0, 1) if v == "governed" else (0, 1, 2))] + [
-    ("printed", 3, 2),
     ("default", 3, 2),
     ("default", 4, 2),
     ("default", 5, 3),
-    ("lookahead", 3, 2),
-    ("lookahead", 5, 3),
+    # each (variant, N) is a compilation of its own: these run with `make test-studies`
+    pytest.param("printed", 3, 2, marks=pytest.mark.study),
+    pytest.param("lookahead", 3, 2, marks=pytest.mark.study),
+    pytest.param("lookahead", 5, 3, marks=pytest.mark.study),
 ]
 
 

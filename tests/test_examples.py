@@ -85,6 +85,7 @@ def test_example_runs(path, cli_runs, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_paper_file_run_equals_builtin_run(cli_runs, capsys):
     """The closed loop from examples/paper.toml is the built-in paper run (to the
     10 significant digits of trajectory.csv) over the test horizon."""

@@ -53,7 +53,8 @@ def test_smoothstep_is_a_c1_ramp():
 
 def _rate(gov, g, p_a, v_a, s=2.0):
     state = GovernorState(g=jnp.asarray(g), v_a_f=jnp.asarray(v_a))
-    rate, room = gov(state, MISSION, jnp.asarray(s), jnp.asarray(1.0), jnp.asarray(p_a), jnp.asarray(v_a))
+    rate, room, rho = gov(state, MISSION, jnp.asarray(s), jnp.asarray(1.0), jnp.asarray(p_a), jnp.asarray(v_a))
+    assert float(rho) == 0.0  # without the vehicle's position the pursuit gate is off
     return float(rate.g), float(room), rate.v_a_f
 
 
@@ -84,8 +85,54 @@ def test_the_prediction_filter_is_first_order_at_its_bandwidth():
     gov = PathSpeedGovernor()
     v_hat = jnp.array([[1.0, -2.0, 0.5]])
     state = GovernorState(g=jnp.asarray(1.0), v_a_f=jnp.zeros((1, 3)))
-    rate, _ = gov(state, MISSION, jnp.asarray(1.0), jnp.asarray(1.0), jnp.array([[30.0, 0.0, 0.0]]), v_hat)
+    rate, _, _ = gov(state, MISSION, jnp.asarray(1.0), jnp.asarray(1.0), jnp.array([[30.0, 0.0, 0.0]]), v_hat)
     np.testing.assert_allclose(np.asarray(rate.v_a_f), gov.bandwidth * np.asarray(v_hat))
+
+
+def test_the_misalignment_filter_converges_to_one_minus_the_cosine_of_the_pursuit_angle():
+    """e' = lambda_e w ((1 - cos theta) - e), w = |vhat|^2/(|vhat|^2 + v_0^2): its fixed point
+    is 1 - cos theta, for an attacker flying at the vehicle (theta = 0) and one at 60
+    degrees; an attacker whose velocity is not yet known (vhat = 0) gives no evidence."""
+    gov = PathSpeedGovernor()
+    p, p_a = jnp.array([0.0, 0.0, 0.0]), jnp.array([[4.0, 0.0, 0.0]])
+    los = -np.array([1.0, 0.0, 0.0])
+    for theta in (0.0, 60.0):
+        th = np.deg2rad(theta)
+        v = 2.0 * (np.cos(th) * los + np.sin(th) * np.array([0.0, 1.0, 0.0]))
+        e_star = 1.0 - np.cos(th)
+        rate = gov.misalignment_rate(jnp.array([e_star]), p, p_a, jnp.asarray(v)[None])
+        assert float(rate[0]) == pytest.approx(0.0, abs=1e-14)
+        rate = gov.misalignment_rate(jnp.array([e_star + 0.1]), p, p_a, jnp.asarray(v)[None])
+        w = 4.0 / (4.0 + gov.speed_floor**2)
+        assert float(rate[0]) == pytest.approx(-gov.evidence_rate * w * 0.1, rel=1e-12)
+    assert float(gov.misalignment_rate(jnp.array([0.3]), p, p_a, jnp.zeros((1, 3)))[0]) == 0.0
+
+
+def test_the_pursuit_gate_releases_the_hold_against_a_pursuer_only():
+    """Where the governor slows s (g falls: the hold-only target, with no room where s
+    would stop), the gate leaves it so against an attacker whose velocity lies 30 degrees
+    off the line of sight (rho = 0), and releases it (g' = (1 - g)/T_r, rho = 1) against
+    one that flies at the vehicle; rho is the smoothstep between theta_0 and theta_1 of the
+    filtered misalignment."""
+    gov = PathSpeedGovernor(go_or_wait=False)
+    lo, hi = (1.0 - np.cos(np.deg2rad(a)) for a in gov.pursuit_angles)
+    assert float(gov.pursuit(jnp.array([0.0]))) == 1.0 and float(gov.pursuit(jnp.array([hi]))) == 0.0
+    assert float(gov.pursuit(jnp.array([0.5 * (lo + hi)]))) == pytest.approx(0.5)
+    assert float(gov.pursuit(jnp.array([hi, 0.0]))) == 1.0  # any pursuer among several
+    s = jnp.asarray(20.0)
+    p_d = MISSION.path(s + gov.time_constant, jnp.array([1.0]))
+    p_a = jnp.asarray(p_d)[None] + 0.3  # no room where s would stop
+    p = jnp.asarray(p_d) - 3.0
+    args = (MISSION, s, jnp.asarray(1.0), p_a, jnp.zeros((1, 3)), jnp.asarray(2.0), p)
+    held = GovernorState(g=jnp.asarray(0.8), v_a_f=jnp.zeros((1, 3)), misalignment=jnp.array([1.0 - np.cos(np.deg2rad(30.0))]))
+    rate, _, rho = gov(held, *args)
+    assert float(rho) == 0.0
+    ungated, _, _ = PathSpeedGovernor(go_or_wait=False, pursuit_gate=False)(held, *args)
+    assert float(rate.g) == float(ungated.g) < 0.0
+    pursued = dataclasses.replace(held, misalignment=jnp.array([0.0]))
+    rate, _, rho = gov(pursued, *args)
+    assert float(rho) == 1.0
+    assert float(rate.g) == pytest.approx((1.0 - 0.8) / gov.recovery)
 
 
 def test_the_governor_scales_the_path_speed_reference_and_nothing_else():

@@ -94,6 +94,7 @@ def test_motor_lag_is_first_order_with_its_time_constant():
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_paper_run_keeps_every_constraint_through_lagging_rotors_at_200_hz():
     """Issue 10's rotor part: 30 ms of motor lag, X layout, each rotor limited to
     m g / 2 (2 m g in all), the law at 200 Hz with its output held."""

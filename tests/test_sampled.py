@@ -86,6 +86,7 @@ def test_plant_integration_between_samples_is_converged(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_converges_to_the_continuous_run_at_first_order(paper):
     """Zero-order hold plus an Euler step of the controller state: an O(T) method, so
     the distance to the continuous-time run falls by 4 as the rate rises by 4 (two
@@ -105,6 +106,7 @@ def test_converges_to_the_continuous_run_at_first_order(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min; test_envelope batches a sampled loop
 def test_batches_under_vmap(paper):
     sc = sampled(paper, 200.0)
     sc2 = eqx.tree_at(lambda s: s.attacker.p_a0, sc, jnp.array([1.5, -0.5, 8.0]))

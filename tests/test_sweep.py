@@ -197,6 +197,7 @@ SUMMARY_KEYS = (
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
     out, outcome = reference
     rows = read_runs(out)
@@ -234,6 +235,7 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_report_and_figures(reference):
     out, outcome = reference
     report = json.loads((out / "report.json").read_text())
@@ -264,6 +266,7 @@ def test_report_and_figures(reference):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_same_command_resumes_and_other_command_is_refused(reference, tmp_path):
     out, _ = reference
     again = run_sweep(CONFIG, out, chunk_size=7, figures=False)  # the store keeps its chunk size
@@ -277,6 +280,7 @@ def test_same_command_resumes_and_other_command_is_refused(reference, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_rerun_reproduces_the_stored_run(reference):
     out, _ = reference
     rows = read_runs(out)

@@ -93,6 +93,7 @@ def test_drag_acts_on_the_velocity_relative_to_the_air():
 
 
 @pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_paper_run_keeps_every_constraint_in_light_turbulence_at_200_hz():
     sc = scenarios.paper()
     sc = dataclasses.replace(sc, control=ControlSettings(rate_hz=200.0), wind=Wind.dryden("light", 10.0))

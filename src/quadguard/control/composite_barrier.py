@@ -534,10 +534,10 @@ class CompositeBarrier(AbstractController):
         # (d alpha_v/d vhat_a) vhat_a' under D6), exactly; the same for sigma.
         vp_dot = self.lookahead(v_pred, va_hat) if self.predicts else None
         if governed:  # D10: g' from the room predicted where s would stop
-            gov_dot, room = self.governor(state.governor, mission, s, sdot, p_a, v_obs, v_d)  # v_d: the mission's
+            gov_dot, room, pursuit = self.governor(state.governor, mission, s, sdot, p_a, v_obs, v_d, p)  # v_d: the mission's
             g_dot = gov_dot.g
         else:
-            gov_dot, room, g_dot = None, None, None
+            gov_dot, room, pursuit, g_dot = None, None, None, None
         _, (dalpha_estimates, dsigma_estimates) = jax.jvp(
             lambda W_, dh_, vo_, vp_, *g_: ref_fn(s, p, p_a, W_, dh_, vo_, vp_, *g_)[0],
             (W_hat, delta_hat, v_obs, v_pred, *gov_args),
@@ -610,7 +610,7 @@ class CompositeBarrier(AbstractController):
             "mu_m_hat": state.mu_m_hat,
             "va_hat": va_hat,
             **({} if self.disturbance is None else {"d_hat": d_hat}),
-            **({} if not governed else {"governor_g": g_gov, "governor_room": room}),
+            **({} if not governed else {"governor_g": g_gov, "governor_room": room, "governor_pursuit": pursuit}),
             **att.signals,
         }
         return ControlOutput(

@@ -29,6 +29,19 @@ now, over the attackers' predicted track:
   ``phi(R) = smoothstep((R - R_0) / w)``: 0 below the reserve ``R_0``, 1 above
   ``R_0 + w``.
 
+The pursuit gate. The prediction's premise is a track that does not react to the
+vehicle. An attacker that flies at the vehicle (pure pursuit, the zoo's commonest law)
+breaks it, and holding s against it only lets it arrive sooner. The governor therefore
+measures, for each attacker, the filtered misalignment ``e`` between its velocity
+estimate and its line of sight to the vehicle (``e' = lambda_e w ((1 - cos theta) - e)``,
+evidence weighted by how well the velocity is known), and releases the hold by
+``rho = max_i (1 - smoothstep((e_i - e_0)/(e_1 - e_0)))``, ``e_k = 1 - cos theta_k``::
+
+    target <- 1 - (1 - target)(1 - rho)
+
+so against a pursuer (rho = 1) s runs at the mission's speed, as without D10. Every
+attacker is taken for a pursuer until its velocity says otherwise (``e(0) = 0``).
+
 It is a reference governor in the sense of Gilbert and Kolmanovsky: holding s is the
 fallback it checks, and it lets s advance only while the point where s would stop keeps
 room over the predicted encounter. It never retreats s (``g >= 0``), which is what made
@@ -55,6 +68,7 @@ Scalar = Float[Array, ""]
 class GovernorState(eqx.Module):
     g: Scalar  # the factor on v_d, in [0, 1]
     v_a_f: Float[Array, "N 3"]  # the attacker velocity the prediction flies on: vhat_a filtered at lambda
+    misalignment: Float[Array, " N"] | None = None  # 1 - cos(vhat_a, line of sight), filtered; None without the gate
 
 
 def smoothstep(x: Scalar) -> Scalar:
@@ -75,6 +89,17 @@ class PathSpeedGovernor(eqx.Module):
     horizon: ``T``, s: the furthest ahead a closest approach is looked for.
     r_max, n: the room's search along the ray (:func:`admissible_margin`): ``n`` points
         in ``[0, r_max]`` m.
+    go_or_wait: hold only where going on would leave no room and holding would.
+    pursuit_gate: do not hold against an attacker that flies at the vehicle (D10's
+        pursuit gate): the prediction's premise, a track that does not react to the
+        vehicle, fails for it, and holding only brings the encounter forward.
+    pursuit_angles: ``(theta_0, theta_1)``, degrees: an attacker whose velocity
+        estimate lies, on the filtered average, within theta_0 of the line of sight to
+        the vehicle is a pursuer (the gate closes the hold), one beyond theta_1 is not.
+    evidence_rate: ``lambda_e``, 1/s: the rate of the filter on the misalignment.
+    speed_floor: ``v_0``, m/s: the evidence accrues at the rate
+        ``lambda_e |vhat_a|^2 / (|vhat_a|^2 + v_0^2)``, so an attacker whose velocity is
+        not yet known (the observer starts at 0) gives none.
     """
 
     reserve: float = eqx.field(static=True, default=0.1)
@@ -88,6 +113,10 @@ class PathSpeedGovernor(eqx.Module):
     n: int = eqx.field(static=True, default=101)
     n_tau: int = eqx.field(static=True, default=13)
     go_or_wait: bool = eqx.field(static=True, default=True)
+    pursuit_gate: bool = eqx.field(static=True, default=True)
+    pursuit_angles: tuple[float, float] = eqx.field(static=True, default=(5.0, 15.0))
+    evidence_rate: float = eqx.field(static=True, default=1.0)
+    speed_floor: float = eqx.field(static=True, default=0.1)
 
     def __check_init__(self):
         if not self.acceleration >= 0:
@@ -98,14 +127,42 @@ class PathSpeedGovernor(eqx.Module):
                 raise ValueError(f"PathSpeedGovernor.{name} must be positive; got {value!r}")
         if not self.reserve >= 0:
             raise ValueError(f"PathSpeedGovernor.reserve must be >= 0; got {self.reserve!r}")
+        lo, hi = self.pursuit_angles
+        if not 0.0 <= lo < hi <= 180.0:
+            raise ValueError(f"PathSpeedGovernor.pursuit_angles must be 0 <= theta_0 < theta_1 <= 180; got {self.pursuit_angles!r}")
+        for name in ("evidence_rate", "speed_floor"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PathSpeedGovernor.{name} must be positive; got {getattr(self, name)!r}")
         for name in ("n", "n_tau"):
             if not getattr(self, name) >= 2:
                 raise ValueError(f"PathSpeedGovernor.{name} must be >= 2; got {getattr(self, name)!r}")
 
     def init(self, n_attackers: int) -> GovernorState:
         """``g(0) = 1`` (the path speed as the mission asks), and the filtered attacker
-        velocity at zero, as the observer's."""
-        return GovernorState(g=jnp.ones(()), v_a_f=jnp.zeros((n_attackers, 3)))
+        velocity at zero, as the observer's; the misalignment at zero: every attacker is
+        taken for a pursuer until its measured velocity says otherwise."""
+        return GovernorState(
+            g=jnp.ones(()),
+            v_a_f=jnp.zeros((n_attackers, 3)),
+            misalignment=jnp.zeros((n_attackers,)) if self.pursuit_gate else None,
+        )
+
+    def misalignment_rate(self, misalignment, p, p_a, v_a_hat):
+        """``e' = lambda_e w ((1 - cos theta) - e)``, ``theta`` the angle between each
+        attacker's velocity estimate and its line of sight to the vehicle, and
+        ``w = |vhat_a|^2 / (|vhat_a|^2 + v_0^2)``."""
+        los = p[None] - p_a
+        los = los / jnp.linalg.norm(los, axis=-1, keepdims=True)
+        vv = jnp.sum(v_a_hat * v_a_hat, axis=-1)
+        cos = jnp.sum(v_a_hat * los, axis=-1) / jnp.sqrt(jnp.maximum(vv, 1e-24))
+        weight = vv / (vv + self.speed_floor**2)
+        return self.evidence_rate * weight * ((1.0 - cos) - misalignment)
+
+    def pursuit(self, misalignment) -> Scalar:
+        """``rho`` in [0, 1]: 1 where some attacker is a pursuer (its filtered misalignment
+        below ``1 - cos theta_0``), 0 where none is (all beyond ``1 - cos theta_1``)."""
+        lo, hi = (1.0 - jnp.cos(jnp.deg2rad(a)) for a in self.pursuit_angles)
+        return jnp.max(1.0 - smoothstep((misalignment - lo) / (hi - lo)))
 
     def taus(self) -> Float[Array, " K"]:
         """The prediction's times, ``tau_k = k T / (K - 1)``."""
@@ -132,20 +189,33 @@ class PathSpeedGovernor(eqx.Module):
         return jnp.min(rooms)
 
     def __call__(
-        self, state: GovernorState, mission: Mission, s, sdot, p_a, v_a_hat, v_d=None
-    ) -> tuple[GovernorState, Scalar]:
+        self, state: GovernorState, mission: Mission, s, sdot, p_a, v_a_hat, v_d=None, p=None
+    ) -> tuple[GovernorState, Scalar, Scalar]:
         """The state's rate, ``g' = (phi - g) / T`` (``T_g`` falling, ``T_r`` rising)
         and ``v_a_f' = lambda (vhat_a - v_a_f)``; and the room ``R*`` of holding.
 
         With ``go_or_wait`` (and the mission's ``v_d``) the target is
         ``1 - (1 - phi(R_go)) phi(R_hold)``: hold only where going on at v_d would leave
         no room and holding would; where neither would, go on (holding too late keeps
-        the path point in the attacker's way)."""
+        the path point in the attacker's way).
+
+        With ``pursuit_gate`` (and the vehicle's ``p``) the hold is released by the
+        pursuit evidence: ``target <- 1 - (1 - target)(1 - rho)``. Returns the rates,
+        the room ``R*`` and ``rho`` (0 without the gate)."""
+        p_a, v_a_hat = jnp.reshape(p_a, (-1, 3)), jnp.reshape(v_a_hat, (-1, 3))
         room = self.room(mission, s, sdot, p_a, state.v_a_f)
         target = smoothstep((room - self.reserve) / self.width)
         if self.go_or_wait and v_d is not None:
             going = smoothstep((self.room(mission, s, sdot, p_a, state.v_a_f, v_d) - self.reserve) / self.width)
             target = 1.0 - (1.0 - going) * target
+        gated = self.pursuit_gate and p is not None and state.misalignment is not None
+        if gated:
+            rho = self.pursuit(state.misalignment)
+            target = 1.0 - (1.0 - target) * (1.0 - rho)
+            e_dot = self.misalignment_rate(state.misalignment, p, p_a, v_a_hat)
+        else:
+            rho, e_dot = jnp.zeros(()), None if state.misalignment is None else jnp.zeros_like(state.misalignment)
         change = target - state.g
         g_dot = change / jnp.where(change < 0.0, self.time_constant, self.recovery)
-        return GovernorState(g=g_dot, v_a_f=self.bandwidth * (jnp.reshape(v_a_hat, (-1, 3)) - state.v_a_f)), room
+        rates = GovernorState(g=g_dot, v_a_f=self.bandwidth * (v_a_hat - state.v_a_f), misalignment=e_dot)
+        return rates, room, rho
