@@ -61,7 +61,7 @@ def make_controller(name: str, variant: str = "default", observer_bandwidth: flo
                 f"variant '{variant}' estimates the attacker velocity with the RBF network and has no observer; "
                 "--observer-bandwidth needs 'default', 'lookahead', 'governed', 'rows' or 'observer'"
             )
-        return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth)))
+        return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth), noise_budget=None))
     if observer_bandwidth is None:
         return CONTROLLERS[name]()
     if name == "cbf_qp":

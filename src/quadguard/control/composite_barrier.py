@@ -522,7 +522,7 @@ class CompositeBarrier(AbstractController):
         c = k_p * sf.G_1 - Ha_T_zv + zs_sig_pa
         if observing:  # the network is not used: its weights stay where they are
             W_dot = jnp.zeros_like(W_hat)
-            obs_dot = self.observer(p_a, state.observer)
+            obs_dot = self.observer(p_a, state.observer, self.observer.bandwidth_for(knowledge.attacker_noise_density))
         else:
             W_dot = jnp.stack(
                 [-gains.n_wa * jnp.outer(design.rbf.basis(E_a[i]), c[i]) - gains.sigma_wa * W_hat[i] for i in range(n_att)]

@@ -30,22 +30,44 @@ class ObserverState(eqx.Module):
 
 class AttackerObserver(eqx.Module):
     """Attributes:
-    bandwidth: ``omega_o``, rad/s.
+    bandwidth: ``omega_o``, rad/s: with a noiseless measurement, and the most the
+        noise law below allows.
+    noise_budget: ``B``, or ``None`` for ``omega_o`` fixed at ``bandwidth``. Position
+        noise of density ``r = sigma^2 T_s`` (white at the sample period) leaves the
+        acceleration estimate, which the composite barrier feeds forward into u (D6),
+        with noise of order ``sqrt(r) omega_o^(5/2)`` (its filter rises as w^2 up to
+        omega_o). Holding that to ``B`` gives ``omega_o = min(bandwidth, (B^2 / r)^(1/5))``.
+        B = 0.02 puts omega_o at 2 rad/s for 5 cm at 200 Hz, the most that issue 10's
+        noise allowed on the paper vehicle (docs/deviations.md, section 8).
     """
 
     bandwidth: float = eqx.field(static=True, default=20.0)
+    noise_budget: float | None = eqx.field(static=True, default=0.02)
 
     def __check_init__(self):
         if not self.bandwidth > 0:
             raise ValueError(f"AttackerObserver.bandwidth must be positive; got {self.bandwidth!r}")
+        if self.noise_budget is not None and not self.noise_budget > 0:
+            raise ValueError(f"AttackerObserver.noise_budget must be positive or None; got {self.noise_budget!r}")
+
+    def bandwidth_for(self, noise_density):
+        """``omega_o`` for a measurement of noise density ``r`` (m^2 s):
+        ``min(bandwidth, (B^2 / r)^(1/5))``, and ``bandwidth`` where r = 0."""
+        if self.noise_budget is None:
+            return self.bandwidth
+        r = jnp.asarray(noise_density, dtype=jnp.float64)
+        noisy = r > 0
+        w = (self.noise_budget**2 / jnp.where(noisy, r, 1.0)) ** 0.2
+        return jnp.where(noisy, jnp.minimum(self.bandwidth, w), self.bandwidth)
 
     def init(self, p_a0: Vec3) -> ObserverState:
         p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)  # (3,), or (N, 3): one observer per attacker
         return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
 
-    def __call__(self, p_a: Vec3, state: ObserverState) -> ObserverState:
-        """The time derivative of the observer state, given the measured ``p_a``."""
-        w = self.bandwidth
+    def __call__(self, p_a: Vec3, state: ObserverState, bandwidth=None) -> ObserverState:
+        """The time derivative of the observer state, given the measured ``p_a`` (at
+        ``bandwidth`` if given, else at the static one)."""
+        w = self.bandwidth if bandwidth is None else bandwidth
         e = p_a - state.p_a_hat
         return ObserverState(
             p_a_hat=state.v_a_hat + 3.0 * w * e,

@@ -358,12 +358,16 @@ class Cylinder(eqx.Module):
 
 
 class Knowledge(eqx.Module):
-    """What a controller may use: the mission, its design constants, m and g."""
+    """What a controller may use: the mission, its design constants, m and g, and the
+    attacker sensor's declared noise density ``r = sigma_p_a^2 T_s`` (m^2 s: its position
+    noise, white at the sample period; 0 for a perfect measurement), which the attacker
+    observer sizes its bandwidth by."""
 
     mission: Mission
     design: Design
     m: Scalar
     g: Scalar
+    attacker_noise_density: Scalar = eqx.field(converter=f64, default=0.0)
 
 
 class Scenario(eqx.Module):
@@ -410,7 +414,9 @@ class Scenario(eqx.Module):
 
     @property
     def knowledge(self) -> Knowledge:
-        return Knowledge(mission=self.mission, design=self.design, m=self.plant.m, g=self.plant.g)
+        period = self.control.period
+        r = 0.0 if self.sensing is None or period is None else self.sensing.sigma_p_a**2 * period
+        return Knowledge(mission=self.mission, design=self.design, m=self.plant.m, g=self.plant.g, attacker_noise_density=r)
 
     @property
     def save_times(self) -> np.ndarray:

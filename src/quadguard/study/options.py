@@ -38,5 +38,5 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="W",
-        help="the attacker observer's bandwidth, rad/s (default 20); lower it for a noisy attacker measurement (docs/numerics.md)",
+        help="the attacker observer's bandwidth, fixed, rad/s. Default: 20 for a noiseless attacker measurement, and from [sensing] sigma_p_a and the rate, min(20, (B^2 / (sigma_p_a^2 T_s))^(1/5)) with B = 0.02, for a noisy one (2 rad/s at 5 cm and 200 Hz; docs/deviations.md, section 8)",
     )
