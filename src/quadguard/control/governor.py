@@ -208,13 +208,14 @@ class PathSpeedGovernor(eqx.Module):
         if self.go_or_wait and v_d is not None:
             going = smoothstep((self.room(mission, s, sdot, p_a, state.v_a_f, v_d) - self.reserve) / self.width)
             target = 1.0 - (1.0 - going) * target
-        gated = self.pursuit_gate and p is not None and state.misalignment is not None
-        if gated:
-            rho = self.pursuit(state.misalignment)
-            target = 1.0 - (1.0 - target) * (1.0 - rho)
-            e_dot = self.misalignment_rate(state.misalignment, p, p_a, v_a_hat)
-        else:
-            rho, e_dot = jnp.zeros(()), None if state.misalignment is None else jnp.zeros_like(state.misalignment)
+        rho, e_dot = jnp.zeros(()), None
+        if state.misalignment is not None:
+            if self.pursuit_gate and p is not None:
+                rho = self.pursuit(state.misalignment)
+                target = 1.0 - (1.0 - target) * (1.0 - rho)
+                e_dot = self.misalignment_rate(state.misalignment, p, p_a, v_a_hat)
+            else:  # no vehicle position given: the evidence stands still
+                e_dot = jnp.zeros_like(state.misalignment)
         change = target - state.g
         g_dot = change / jnp.where(change < 0.0, self.time_constant, self.recovery)
         rates = GovernorState(g=g_dot, v_a_f=self.bandwidth * (v_a_hat - state.v_a_f), misalignment=e_dot)
