@@ -189,10 +189,13 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 
 
 #: every variant with one attacker (three random states; two for D10, whose factor g
-#: enters only as a scale of v_d); several attackers for the law
+#: enters only as a scale of v_d; one for D1-D8, the default without D11's scalar in
+#: the preference, which the identity does not see: it holds for any alpha_v); several attackers for the law
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
-IDENTITY_CASES = [(v, seed, 1) for v in VARIANTS for seed in ((0, 1) if v == "governed" else (0, 1, 2))] + [
+IDENTITY_CASES = [
+    (v, seed, 1) for v in VARIANTS for seed in ((0, 1) if v == "governed" else (0,) if v == "disturbance" else (0, 1, 2))
+] + [
     ("default", 3, 2),
     ("default", 4, 2),
     ("default", 5, 3),
@@ -386,3 +389,92 @@ def test_barrier_weight_of_the_default_is_K_v_K_e_eps_squared():
 
     curvature = float(jax.grad(jax.grad(V_along))(0.0))
     assert curvature == pytest.approx(1.0 / eps**2, rel=1e-3)
+
+
+# --- D11: the tracking preference regularised by the attackers' authority ----------
+
+
+def _aligned_state(s=3.84, beyond=0.52, d_e=1.6, side=0.0):
+    """The paper's mission with the path point on the line from the vehicle to the
+    attacker, ``beyond`` m short of the attacker and ``d_e`` m from the vehicle (the
+    geometry where issue-sweep run 19 stopped under D10 without D11); ``side`` m moves
+    the attacker off that line."""
+    u = jnp.array([-0.67, -0.12, -0.73])
+    u = u / jnp.linalg.norm(u)
+    t = jnp.cross(u, jnp.array([0.0, 0.0, 1.0]))
+    t = t / jnp.linalg.norm(t)
+    d_a = jnp.sqrt((d_e + beyond) ** 2 + side**2)
+    p_d = KN.mission.path(jnp.asarray(s), d_a[None])
+    p = p_d + d_e * u
+    p_a = (p_d - beyond * u + side * t)[None]
+    return jnp.asarray(s), p, p_a
+
+
+def _tube_gradients(s, p, p_a):
+    """``G_2,e = grad_p (eta_e^2/2)`` and ``G_1,e = -grad_{p_a} (eta_e^2/2)``."""
+    tube = lambda p_, pa_: barrier.barrier_terms(KN.mission, s, p_, pa_)[0]
+    G2, dpa = jax.grad(tube, argnums=(0, 1))(p, p_a)
+    return G2, -dpa
+
+
+def test_the_vehicle_loses_its_authority_over_the_tube_where_the_path_point_lies_towards_the_attacker():
+    """The cause D11 answers. Moving towards p_d lowers d_e but, when the attacker lies
+    beyond p_d, also lowers d_a, and the paper's tube narrows as d_a falls
+    (Omega_H = ... - 4.5/d_a): the two effects on eta_e cancel in grad_p, not in
+    grad_{p_a}. So the attacker moves the tube barrier several times more than the
+    vehicle can, and D7's preference, which compensates the attacker's share
+    G_1,e^T vhat_a, asks for a velocity of that ratio times the attacker's speed. With
+    the attacker well off that line the vehicle keeps its authority."""
+    G2, G1 = _tube_gradients(*_aligned_state(side=0.2))
+    assert float(jnp.linalg.norm(G1)) > 3.0 * float(jnp.linalg.norm(G2))
+    G2, G1 = _tube_gradients(*_aligned_state(beyond=-0.5, side=2.0))
+    assert float(jnp.linalg.norm(G1)) < float(jnp.linalg.norm(G2))
+
+
+@pytest.mark.parametrize("mu", [0.25, 1.0, 4.0])
+def test_the_authority_regularised_preference_compensates_at_most_half_the_attackers_speed(mu):
+    """D11: alpha = a0 + G (n - G^T a0) / (|G|^2 + lambda^2 + mu |G_1|^2). Its part that
+    answers the attackers' share n = G_1^T vhat_a has norm
+    |G| |G_1^T vhat_a| / (|G|^2 + lambda^2 + mu |G_1|^2) <= |vhat_a| / (2 sqrt(mu))
+    (Cauchy-Schwarz, then 2 sqrt(mu) |G| |G_1| <= |G|^2 + mu |G_1|^2), however large the
+    attackers' authority |G_1| / |G|; without D11 (mu = 0) it grows with that ratio."""
+    ctrl = dataclasses.replace(CompositeBarrier(), attacker_authority=mu)
+    rng = np.random.default_rng(11)
+    worst_with, worst_without = 0.0, 0.0
+    for _ in range(200):
+        G = rng.normal(size=3) * 10.0 ** rng.uniform(-2, 1)
+        G_1 = rng.normal(size=6) * 10.0 ** rng.uniform(-2, 2)  # two attackers' blocks side by side
+        v = rng.normal(size=6)
+        n = G_1 @ v
+        a = ctrl._d1(jnp.zeros(3), jnp.asarray(G), jnp.asarray(n), mu * (G_1 @ G_1))
+        worst_with = max(worst_with, float(jnp.linalg.norm(a)) / np.linalg.norm(v))
+        a0 = ctrl._d1(jnp.zeros(3), jnp.asarray(G), jnp.asarray(n))
+        worst_without = max(worst_without, float(jnp.linalg.norm(a0)) / np.linalg.norm(v))
+    assert worst_with <= 0.5 / np.sqrt(mu) + 1e-12
+    assert worst_without > 2.0 / np.sqrt(mu)
+
+
+def test_d11_lowers_the_acceleration_the_attackers_motion_asks_and_nothing_where_it_is_far():
+    """Near the aligned geometry (the attacker 0.2 m off the line, climbing at the vehicle
+    at 1.5 m/s, as in run 19) the velocity reference's rate along the attacker's motion,
+    |H_a vhat_a|, which (24) feeds forward into u, is a third lower with D11 (the tube
+    row, not the preference, then answers the attacker's share: the slack grows). With
+    the attacker far (|G_1,e| ~ 0) the reference is D1-D8's to round-off."""
+    new, old = CompositeBarrier(), CompositeBarrier.disturbance_observed()
+    assert new.attacker_authority == 1.0 and old.attacker_authority == 0.0
+    s, p, p_a = _aligned_state(side=0.2)
+    va = jnp.array([[0.0, 0.0, -1.5]])
+    W, dh = jnp.zeros((1, KN.design.rbf.n, 3)), jnp.zeros(1)
+
+    def rate(ctrl, q):
+        H = jax.jacfwd(lambda q_: ctrl.stabilising_function(KN, s, p, q_, W, dh, va).alpha_v)(q)
+        return float(jnp.linalg.norm(H.reshape(3, 3) @ va[0]))
+
+    assert rate(new, p_a) < 0.75 * rate(old, p_a)
+    far = p_a + jnp.array([[0.0, 0.0, 60.0]])
+    np.testing.assert_allclose(
+        new.stabilising_function(KN, s, p, far, W, dh, va).alpha_v,
+        old.stabilising_function(KN, s, p, far, W, dh, va).alpha_v,
+        rtol=1e-6,
+        atol=1e-9,
+    )

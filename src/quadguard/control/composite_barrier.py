@@ -48,6 +48,11 @@ Variants (docs/deviations.md argues each):
   the partials of sigma, exactly as above). Signal ``tracking_slack`` says when and by
   how much the tube was given up to safety. With D8, the disturbance observer of
   :mod:`quadguard.control.disturbance` (``CompositeBarrier.rows()`` is D1-D7 without it).
+  With D11, D7's tracking preference alpha_e is D1's law with ``lambda^2 + mu |G_1,e|^2``
+  in place of ``lambda^2``: where the attackers move the tube barrier more than the
+  vehicle can (the path point lies towards an attacker, and the tube narrows as it
+  closes), the preference no longer asks for a velocity that grows with that share
+  (``CompositeBarrier.disturbance_observed()``, ``disturbance``, is D1-D8 without it).
 * ``CompositeBarrier.with_lookahead()`` (``lookahead``) - the default plus D9: the safety
   barrier on the look-ahead distance of :mod:`quadguard.control.lookahead` (the
   predicted miss distance), which asks for the sideways escape a head-on encounter
@@ -160,6 +165,10 @@ class CompositeBarrier(AbstractController):
             velocity; the safety row is hard.
         yield_path_speed: D7's QP also chooses the path-speed reference sigma (else
             sigma = v_d).
+        attacker_authority: ``mu`` of D11 (``step1="rows"`` only): D7's tracking preference
+            alpha_e is D1's law with ``lambda^2 + mu |G_1,e|^2`` in place of ``lambda^2``,
+            where ``G_1,e`` is the gradient of the tube barrier in the attackers'
+            positions; ``0`` is D7's preference as in quadguard 0.4.
         observer: the attacker observer used with ``attacker_velocity="observer"``.
         disturbance: D8, an observer of the external acceleration whose estimate the
             velocity loop cancels (:class:`~quadguard.control.disturbance.DisturbanceObserver`);
@@ -176,6 +185,7 @@ class CompositeBarrier(AbstractController):
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
     yield_path_speed: bool = eqx.field(static=True, default=False)
+    attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
     disturbance: DisturbanceObserver | None = DisturbanceObserver()
     lookahead: LookAhead | None = None
@@ -229,8 +239,13 @@ class CompositeBarrier(AbstractController):
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
-        """quadguard 0.3's default: D1-D7, without the disturbance observer D8."""
-        return cls(disturbance=None)
+        """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11)."""
+        return cls(disturbance=None, attacker_authority=0.0)
+
+    @classmethod
+    def disturbance_observed(cls) -> CompositeBarrier:
+        """quadguard 0.4's default: D1-D8, D7's tracking preference without D11."""
+        return cls(attacker_authority=0.0)
 
     @classmethod
     def with_lookahead(cls) -> CompositeBarrier:
@@ -244,6 +259,7 @@ class CompositeBarrier(AbstractController):
             "default": cls(),
             "lookahead": cls.with_lookahead(),
             "governed": cls(governor=PathSpeedGovernor()),
+            "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
             "observer": cls(step1="composite", disturbance=None, lookahead=None),
@@ -361,10 +377,12 @@ class CompositeBarrier(AbstractController):
             slack=slack,
         )
 
-    def _d1(self, a0: Vec3, G: Vec3, n: Scalar) -> Vec3:
+    def _d1(self, a0: Vec3, G: Vec3, n: Scalar, authority: Scalar | float = 0.0) -> Vec3:
         """D1's regularised inverse of ``G^T alpha = n``: ``a0 + G (n - G^T a0) / (|G|^2 + lambda^2)``
-        (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18))."""
-        return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2)
+        (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18)); the minimiser of
+        ``(G^T alpha - n)^2 + (lambda^2 + authority) |alpha - a0|^2``. D11 passes the
+        attackers' authority over the barrier, ``mu |G_1|^2``, in ``authority``."""
+        return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2 + authority)
 
     def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
@@ -402,7 +420,11 @@ class CompositeBarrier(AbstractController):
         G_1_blocks = G_1.reshape(2, -1, 3)
         robust = jnp.stack([delta_hat @ robust_gain(jnp.sum(G_1_blocks[j] ** 2, axis=1), eps_r) for j in range(2)])
         comp = G_1 @ va_hat.ravel() - robust - known
-        alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0])
+        # D11: the preference regularised by the attackers' authority over the tube barrier
+        # (|G_1,e|^2 against the vehicle's |G_2,e|^2), so that it never asks for more than
+        # |vhat_a| / (2 sqrt(mu)) to compensate the attackers' share of the tube's rate
+        authority = self.attacker_authority * (G_1[0] @ G_1[0])
+        alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0], authority)
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.yield_path_speed:
             # the decision is (alpha_v, w sigma), w = |dp_d/ds|: the path speed in m/s

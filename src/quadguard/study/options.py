@@ -31,7 +31,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         "--variant",
         default="default",
         choices=VARIANTS,
-        help="composite-barrier variant: 'default' (D1-D8, docs/deviations.md), 'lookahead' (D1-D9, the look-ahead safety barrier), 'governed' (D1-D8 with D10, the path-speed governor), 'rows' (D1-D7, quadguard 0.3's default), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
+        help="composite-barrier variant: 'default' (D1-D8 with D11, docs/deviations.md), 'lookahead' (the default with D9, the look-ahead safety barrier), 'governed' (the default with D10, the path-speed governor), 'disturbance' (D1-D8, quadguard 0.4's default), 'rows' (D1-D7, quadguard 0.3's default), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'",
     )
     p.add_argument(
         "--observer-bandwidth",
