@@ -189,13 +189,14 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 
 
 #: every variant with one attacker (three random states; two for D10, whose factor g
-#: enters only as a scale of v_d; one for D1-D8, the default without D11's scalar in
-#: the preference, which the identity does not see: it holds for any alpha_v); several attackers for the law
+#: enters only as a scale of v_d; D1-D8, the default without D11's scalar in the
+#: preference, with the studies: the identity holds for any alpha_v); several attackers for the law
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
 IDENTITY_CASES = [
-    (v, seed, 1) for v in VARIANTS for seed in ((0, 1) if v == "governed" else (0,) if v == "disturbance" else (0, 1, 2))
+    (v, seed, 1) for v in VARIANTS if v != "disturbance" for seed in ((0, 1) if v == "governed" else (0, 1, 2))
 ] + [
+    pytest.param("disturbance", 0, 1, marks=pytest.mark.study),
     ("default", 3, 2),
     ("default", 4, 2),
     ("default", 5, 3),
@@ -466,9 +467,12 @@ def test_d11_lowers_the_acceleration_the_attackers_motion_asks_and_nothing_where
     va = jnp.array([[0.0, 0.0, -1.5]])
     W, dh = jnp.zeros((1, KN.design.rbf.n, 3)), jnp.zeros(1)
 
+    @eqx.filter_jit
+    def jac(ctrl, q):
+        return jax.jacfwd(lambda q_: ctrl.stabilising_function(KN, s, p, q_, W, dh, va).alpha_v)(q)
+
     def rate(ctrl, q):
-        H = jax.jacfwd(lambda q_: ctrl.stabilising_function(KN, s, p, q_, W, dh, va).alpha_v)(q)
-        return float(jnp.linalg.norm(H.reshape(3, 3) @ va[0]))
+        return float(jnp.linalg.norm(jac(ctrl, q).reshape(3, 3) @ va[0]))
 
     assert rate(new, p_a) < 0.75 * rate(old, p_a)
     far = p_a + jnp.array([[0.0, 0.0, 60.0]])

@@ -181,3 +181,34 @@ def test_a_start_the_ungoverned_default_loses_completes_with_the_governor():
     assert g.min() < 0.5  # it did hold s back
     assert min(float(governed.signals[f"margin_{k}"].min()) for k in ("safety", "upper", "lower")) > 0
     assert g[-1] > 0.9  # and lets it go once the attacker has passed
+
+
+#: the robust-controller issue's draws of the paper scenario (docs/sweeps.md)
+ISSUE_VARY = (
+    "attacker.p_a0[0]=uniform(0, 2)",
+    "attacker.p_a0[1]=uniform(-2, 0)",
+    "attacker.p_a0[2]=uniform(9, 11)",
+    "attacker.speed_scale=uniform(0.7, 1.3)",
+    "plant.m*=uniform(0.8, 1.2)",
+    "plant.J*=uniform(0.8, 1.2)",
+    "plant.N1.amplitude=uniform(0, 0.2)",
+)
+
+
+@pytest.mark.study
+def test_d11_removes_the_governed_loops_stop_while_the_attacker_passes_a_held_path_point():
+    """The issue sweep's run 19 (docs/deviations.md, D11): D10 holds s while the attacker
+    passes 0.53 m from the held path point. Without D11 the preference's compensation of
+    the attacker's share of the tube turns the thrust over at 5.94 s with every margin
+    above 0.5 m at the stop; with D11 the run completes with every constraint kept."""
+    from quadguard.simulate import simulate
+    from quadguard.study.sweep.runner import SweepConfig, prepare, run_scenario
+
+    sc = run_scenario(prepare(SweepConfig("paper", n=64, seed=0, vary=ISSUE_VARY, max_steps=10_000)), 19)
+    before = simulate(sc, CompositeBarrier(attacker_authority=0.0, governor=PathSpeedGovernor()), check=False)
+    assert before.status == "thrust_reversed"
+    assert min(float(before.signals[f"margin_{k}"][-1]) for k in ("safety", "upper", "lower")) > 0.5  # at the stop
+    after = simulate(sc, CompositeBarrier(governor=PathSpeedGovernor()), check=False)
+    assert after.status == "completed"
+    assert after.signals["ctrl_governor_g"].min() < 0.1  # it held s, as before
+    assert min(float(after.signals[f"margin_{k}"].min()) for k in ("safety", "upper", "lower")) > 0
