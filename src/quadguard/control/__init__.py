@@ -65,5 +65,5 @@ def make_controller(name: str, variant: str = "default", observer_bandwidth: flo
     if observer_bandwidth is None:
         return CONTROLLERS[name]()
     if name == "cbf_qp":
-        return CBFQP(observer_bandwidth=float(observer_bandwidth))
+        return CBFQP(observer_bandwidth=float(observer_bandwidth), observer_noise_budget=None)
     raise QuadguardError(f"controller '{name}' has no attacker observer; drop --observer-bandwidth")

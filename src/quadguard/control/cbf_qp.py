@@ -44,6 +44,10 @@ linear observer per attacker in the controller state (triple pole at ``-omega_o`
 
 started at ``phat_a(0) = p_a(0)``, ``vhat_a(0) = ahat_a(0) = 0``. The estimates
 ``vhat_a,i``, ``ahat_a,i`` stand for ``v_a,i``, ``a_a,i`` in ``h'`` and ``h''``.
+``omega_o`` follows the attacker sensor's declared noise by the composite barrier's law
+(:meth:`AttackerObserver.bandwidth_for`): ``h''`` carries ``ahat_a`` into the rows'
+bounds as D6 carries it into u, so the same budget applies. Without noise it is
+``observer_bandwidth``.
 
 Nominal law: the attraction and damping of M_2 (same gains, no repulsion), so the
 two baselines differ only in how they keep away from the attacker::
@@ -398,7 +402,11 @@ class CBFQP(AbstractController):
         alpha_1, alpha_2: the linear class-K gains of the HOCBF, 1/s (every row).
         thrust_to_weight: ``F_max / (m g)``.
         min_thrust_ratio: ``F_min / (m g)``, the floor on ``u_3``.
-        observer_bandwidth: ``omega_o`` of the attacker observers, rad/s.
+        observer_bandwidth: ``omega_o`` of the attacker observers, rad/s, with a noiseless
+            attacker sensor, and the most the noise law allows.
+        observer_noise_budget: ``B`` of :class:`AttackerObserver`'s noise law
+            (``omega_o = min(observer_bandwidth, (B^2 / r)^(1/5))``), or ``None`` for
+            ``omega_o`` fixed at ``observer_bandwidth``.
         fallback_weight: ``w`` of the infeasible case's fallback (module docstring).
         attitude: the attitude loop (the same default as M_1).
     """
@@ -410,6 +418,7 @@ class CBFQP(AbstractController):
     thrust_to_weight: float = eqx.field(static=True, default=2.5)
     min_thrust_ratio: float = eqx.field(static=True, default=0.1)
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
+    observer_noise_budget: float | None = eqx.field(static=True, default=0.02)
     fallback_weight: float = eqx.field(static=True, default=1e6)
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)  # M_1's default loop (D2, D3, D5)
 
@@ -421,6 +430,10 @@ class CBFQP(AbstractController):
         for field in ("k_p", "k_d", "alpha_1", "alpha_2", "thrust_to_weight", "observer_bandwidth", "fallback_weight"):
             if not getattr(self, field) > 0:
                 raise QuadguardError(f"CBFQP.{field} must be positive; got {getattr(self, field)} ({example})")
+        if self.observer_noise_budget is not None and not self.observer_noise_budget > 0:
+            raise QuadguardError(
+                f"CBFQP.observer_noise_budget must be positive, or None for a fixed bandwidth; got {self.observer_noise_budget}"
+            )
         if not 0 < self.min_thrust_ratio < self.thrust_to_weight / 2**0.5:
             raise QuadguardError(
                 "CBFQP.min_thrust_ratio must lie in (0, thrust_to_weight/sqrt(2)) so the thrust box "
@@ -518,8 +531,11 @@ class CBFQP(AbstractController):
         sddot = -design.position.K_s * (sdot - v_d)
 
         # attacker observers (velocity and acceleration from positions), one per attacker
-        obs_dot = AttackerObserver(self.observer_bandwidth)(
-            p_a, ObserverState(p_a_hat=state.p_a_hat, v_a_hat=state.v_a_hat, a_a_hat=state.a_a_hat)
+        observer = AttackerObserver(self.observer_bandwidth, self.observer_noise_budget)
+        obs_dot = observer(
+            p_a,
+            ObserverState(p_a_hat=state.p_a_hat, v_a_hat=state.v_a_hat, a_a_hat=state.a_a_hat),
+            observer.bandwidth_for(knowledge.attacker_noise_density),
         )
 
         u_nom = self.nominal(knowledge, s, sdot, p, v, p_a)
