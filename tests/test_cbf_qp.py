@@ -19,6 +19,7 @@ import quadguard  # noqa: F401  (x64)
 from quadguard import scenarios
 from quadguard.control import CBFQP, CONTROLLERS
 from quadguard.control.cbf_qp import CBFQPState, project_box_halfspace, solve_thrust_qp
+from quadguard.control.observer import AttackerObserver
 from quadguard.control.qp import INFEASIBLE, OPTIMAL, project_halfspaces
 from quadguard.model.rigid_body import PlantState
 from quadguard.errors import QuadguardError
@@ -678,7 +679,7 @@ def test_nearly_dependent_rows_still_certify_infeasibility():
 def test_the_observer_bandwidth_follows_the_declared_attacker_noise(paper):
     """The filter's observers take omega_o from the attacker sensor's declared noise by
     the composite barrier's law (h'' carries ahat_a into the rows as D6 carries it into
-    u): 2 rad/s at 5 cm and 200 Hz, omega_max without noise, and fixed where the budget
+    u): 1 rad/s at 5 cm and 200 Hz, omega_max without noise, and fixed where the budget
     is None. The observer's jerk state integrates omega_o^3 e."""
     ctrl = CBFQP()
     p_a, e = jnp.array([2.0, -1.0, 10.0]), jnp.array([0.01, -0.02, 0.005])
@@ -693,7 +694,8 @@ def test_the_observer_bandwidth_follows_the_declared_attacker_noise(paper):
         return float(np.cbrt(np.asarray(out.state_dot.a_a_hat)[0] / np.asarray(e)).mean())
 
     assert omega(ctrl, 0.0) == pytest.approx(20.0, rel=1e-12)
-    assert omega(ctrl, 0.05**2 / 200.0) == pytest.approx(2.0, rel=1e-12)
+    assert omega(ctrl, 0.05**2 / 200.0) == pytest.approx(float(AttackerObserver().bandwidth_for(0.05**2 / 200.0)), rel=1e-12)
+    assert omega(ctrl, 0.05**2 / 200.0) == pytest.approx(1.0, abs=0.005)
     assert omega(CBFQP(observer_noise_budget=None), 0.05**2 / 200.0) == pytest.approx(20.0, rel=1e-12)
     with pytest.raises(QuadguardError, match="observer_noise_budget must be positive"):
         CBFQP(observer_noise_budget=0.0)

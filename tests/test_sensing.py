@@ -91,11 +91,14 @@ def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run():
 
 def test_the_observer_bandwidth_follows_the_declared_attacker_noise():
     """omega_o = min(omega_max, (B^2 / r)^(1/5)), r = sigma_p_a^2 T_s: omega_max without
-    noise or continuous control, 2 rad/s at issue 10's 5 cm and 200 Hz, falling as
-    sigma^(-2/5); and the scenario hands the controller r from its [sensing] and rate."""
+    noise or continuous control, 1 rad/s at issue 10's 5 cm and 200 Hz (B = 0.0035),
+    falling as sigma^(-2/5); and the scenario hands the controller r from its [sensing]
+    and rate."""
     obs = CompositeBarrier().observer
+    assert obs.noise_budget == 0.0035
     assert float(obs.bandwidth_for(0.0)) == obs.bandwidth
-    assert float(obs.bandwidth_for(0.05**2 / 200.0)) == pytest.approx(2.0, rel=1e-12)
+    assert float(obs.bandwidth_for(0.05**2 / 200.0)) == pytest.approx(1.0, abs=0.005)
+    assert float(obs.bandwidth_for(0.05**2 / 200.0)) == pytest.approx((0.0035**2 * 200.0 / 0.05**2) ** 0.2, rel=1e-12)
     w1, w2 = (float(obs.bandwidth_for(s**2 / 200.0)) for s in (0.01, 0.04))
     assert np.log(w2 / w1) / np.log(4.0) == pytest.approx(-0.4, rel=1e-12)
     assert float(obs.bandwidth_for(1e-14)) == obs.bandwidth  # a tiny noise: capped at omega_max
@@ -111,7 +114,7 @@ def test_attacker_noise_needs_a_slower_observer():
     """Issue 10's noise at 200 Hz (1 cm, 0.5 deg, 5 cm on the attacker). With the
     observer fixed at 20 rad/s the velocity estimate's derivative, which the law feeds
     forward, is differentiated noise: the run stops with its thrust turned over, safety
-    kept. The default sizes the observer by the declared noise (2 rad/s here), and every
+    kept. The default sizes the observer by the declared noise (1 rad/s here), and every
     constraint holds over the 20 s (docs/deviations.md, section 8)."""
     sc = noisy(scenarios.paper(), **TARGET, seed=0)
     fast = simulate(sc, dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=20.0, noise_budget=None)))

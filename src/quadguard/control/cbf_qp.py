@@ -162,7 +162,7 @@ from quadguard.control.base import (
     attitude_stage,
     start_command_filter,
 )
-from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.control.observer import NOISE_BUDGET, AttackerObserver, ObserverState
 from quadguard.control.qp import OPTIMAL, project_halfspaces
 from quadguard.model.rigid_body import E_Z, PlantState
 from quadguard.errors import QuadguardError
@@ -418,7 +418,7 @@ class CBFQP(AbstractController):
     thrust_to_weight: float = eqx.field(static=True, default=2.5)
     min_thrust_ratio: float = eqx.field(static=True, default=0.1)
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
-    observer_noise_budget: float | None = eqx.field(static=True, default=0.02)
+    observer_noise_budget: float | None = eqx.field(static=True, default=NOISE_BUDGET)
     fallback_weight: float = eqx.field(static=True, default=1e6)
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)  # M_1's default loop (D2, D3, D5)
 

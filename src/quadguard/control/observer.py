@@ -28,6 +28,10 @@ class ObserverState(eqx.Module):
     a_a_hat: Vec3  # ... of its acceleration
 
 
+#: ``B`` of :class:`AttackerObserver`'s noise law, m/s^2 (its docstring); also the CBF-QP filter's
+NOISE_BUDGET = 0.0035
+
+
 class AttackerObserver(eqx.Module):
     """Attributes:
     bandwidth: ``omega_o``, rad/s: with a noiseless measurement, and the most the
@@ -37,12 +41,15 @@ class AttackerObserver(eqx.Module):
         acceleration estimate, which the composite barrier feeds forward into u (D6),
         with noise of order ``sqrt(r) omega_o^(5/2)`` (its filter rises as w^2 up to
         omega_o). Holding that to ``B`` gives ``omega_o = min(bandwidth, (B^2 / r)^(1/5))``.
-        B = 0.02 puts omega_o at 2 rad/s for 5 cm at 200 Hz, the most that issue 10's
-        noise allowed on the paper vehicle (docs/deviations.md, section 8).
+        B = 0.0035 m/s^2 puts omega_o at 1 rad/s for 5 cm at 200 Hz: half the 2 rad/s
+        at which issue 10's full case (noise, rotors, turbulence) first fails on
+        RotorPy's aerodynamics, where every seed holds at 1 rad/s
+        (docs/deviations.md, section 8; B = 0.02, 2 rad/s there, until the
+        thirteenth session).
     """
 
     bandwidth: float = eqx.field(static=True, default=20.0)
-    noise_budget: float | None = eqx.field(static=True, default=0.02)
+    noise_budget: float | None = eqx.field(static=True, default=NOISE_BUDGET)
 
     def __check_init__(self):
         if not self.bandwidth > 0:
