@@ -152,3 +152,34 @@ def test_default_rotors_for_a_plant_without_a_rotor_table():
     rotors = with_rotorpy_rotors(sc).plant.rotors
     assert rotors.layout == "x" and np.isclose(float(rotors.T_max), float(sc.plant.F_max) / 4)
     assert np.isclose(float(rotors.time_constant), rp.DEFAULT_TIME_CONSTANT)
+
+
+@pytest.mark.slow
+@pytest.mark.study
+def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
+    """Issue 10's full case on RotorPy (aerodynamics, light turbulence, 30-ms rotors,
+    200 Hz, 1 cm / 0.5 deg on the vehicle and 5 cm on the attacker), seed 0. With the
+    observer's old noise budget (B = 0.02, 2 rad/s) the thrust turns over at the
+    encounter, safety kept; without the attacker's noise (and the same 2 rad/s) the run
+    completes, so the attacker's noise is the cause; with the default budget (1 rad/s)
+    every constraint holds over the 20 s (docs/deviations.md, section 8)."""
+    import dataclasses
+
+    from quadguard.control.observer import AttackerObserver
+
+    sc = load(PAPER_VEHICLE)
+    noisy = dataclasses.replace(
+        sc.sensing, sigma_p=jnp.asarray(0.01), sigma_Theta=jnp.asarray(0.0087), sigma_p_a=jnp.asarray(0.05)
+    )
+    sc = dataclasses.replace(sc, sensing=noisy)
+    old = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(noise_budget=0.02))
+    stopped = simulate_rotorpy(sc, old, check=False)
+    assert stopped.status == "thrust_reversed" and stopped.signals["margin_safety"].min() > 0
+    assert 7.0 < stopped.t[-1] < 8.0
+    quiet = dataclasses.replace(sc, sensing=dataclasses.replace(noisy, sigma_p_a=jnp.asarray(0.0)))
+    at_2 = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=2.0, noise_budget=None))
+    assert simulate_rotorpy(quiet, at_2, check=False).ok
+    held = simulate_rotorpy(sc, CompositeBarrier())
+    assert held.ok, held.message
+    for k in ("safety", "upper", "lower"):
+        assert held.signals[f"margin_{k}"].min() > 0.03, k
