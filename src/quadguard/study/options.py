@@ -38,5 +38,5 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="W",
-        help="the attacker observer's bandwidth, fixed, rad/s. Default: 20 for a noiseless attacker measurement, and from [sensing] sigma_p_a and the rate, min(20, (B^2 / (sigma_p_a^2 T_s))^(1/5)) with B = 0.02, for a noisy one (2 rad/s at 5 cm and 200 Hz; docs/deviations.md, section 8)",
+        help="the attacker observer's bandwidth, fixed, rad/s. Default: 20 for a noiseless attacker measurement, and from [sensing] sigma_p_a and the rate, min(20, (B^2 / (sigma_p_a^2 T_s))^(1/5)) with B = 0.0035 m/s^2, for a noisy one (1 rad/s at 5 cm and 200 Hz; docs/deviations.md, section 8)",
     )
