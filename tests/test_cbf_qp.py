@@ -684,18 +684,18 @@ def test_the_observer_bandwidth_follows_the_declared_attacker_noise(paper):
     ctrl = CBFQP()
     p_a, e = jnp.array([2.0, -1.0, 10.0]), jnp.array([0.01, -0.02, 0.005])
     state = _state(ctrl, paper, s=1.0, sdot=1.0, p_a_hat=p_a - e, v_a_hat=[0.0, 0.0, 0.0], a_a_hat=[0.0, 0.0, 0.0])
-    p, v = jnp.array([0.3, -0.2, -0.5]), jnp.zeros(3)
-
-    plant = PlantState(p=p, v=v, Theta=jnp.zeros(3), omega=jnp.zeros(3))
+    plant = PlantState(p=jnp.array([0.3, -0.2, -0.5]), v=jnp.zeros(3), Theta=jnp.zeros(3), omega=jnp.zeros(3))
 
     def omega(ctrl, r):
         knowledge = dataclasses.replace(paper.knowledge, attacker_noise_density=r)
         out = eqx.filter_jit(ctrl)(jnp.asarray(0.5), plant, p_a[None], state, knowledge)
         return float(np.cbrt(np.asarray(out.state_dot.a_a_hat)[0] / np.asarray(e)).mean())
 
+    r = 0.05**2 / 200.0  # 5 cm at 200 Hz
     assert omega(ctrl, 0.0) == pytest.approx(20.0, rel=1e-12)
-    assert omega(ctrl, 0.05**2 / 200.0) == pytest.approx(float(AttackerObserver().bandwidth_for(0.05**2 / 200.0)), rel=1e-12)
-    assert omega(ctrl, 0.05**2 / 200.0) == pytest.approx(1.0, abs=0.005)
-    assert omega(CBFQP(observer_noise_budget=None), 0.05**2 / 200.0) == pytest.approx(20.0, rel=1e-12)
+    w = omega(ctrl, r)
+    assert w == pytest.approx(float(AttackerObserver().bandwidth_for(r)), rel=1e-12)
+    assert w == pytest.approx(1.0, abs=0.005)
+    assert omega(CBFQP(observer_noise_budget=None), r) == pytest.approx(20.0, rel=1e-12)
     with pytest.raises(QuadguardError, match="observer_noise_budget must be positive"):
         CBFQP(observer_noise_budget=0.0)
