@@ -13,9 +13,16 @@ os.environ.setdefault("QUADGUARD_CACHE_DIR", "off")
 
 import jax  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 import quadguard  # noqa: E402,F401  (enables jax_enable_x64)
 
 assert jax.config.jax_enable_x64
+
+#: the sensing of issue 10's target case, in one place for every test that flies it
+#: (tests/test_sensing.py on quadguard's plant, tests/test_rotorpy.py on RotorPy's):
+#: 1 cm on the vehicle's position, 0.5 degree on its attitude, 5 cm on the attacker's
+ISSUE10_NOISE = dict(sigma_p=0.01, sigma_Theta=float(np.deg2rad(0.5)), sigma_p_a=0.05)
 
 # Property tests draw the same examples on every run, so that `make test` is reproducible;
 # HYPOTHESIS_PROFILE=explore draws new ones (to look for failures, not for CI).

@@ -23,6 +23,8 @@ from quadguard.model.rigid_body import PlantState, plant_vector_field, rotation 
 from quadguard.scenario import load  # noqa: E402
 from quadguard.simulate import simulate  # noqa: E402
 
+from conftest import ISSUE10_NOISE  # noqa: E402
+
 PAPER_VEHICLE = "examples/paper-vehicle.toml"
 
 
@@ -168,9 +170,7 @@ def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
     from quadguard.control.observer import AttackerObserver
 
     sc = load(PAPER_VEHICLE)
-    noisy = dataclasses.replace(
-        sc.sensing, sigma_p=jnp.asarray(0.01), sigma_Theta=jnp.asarray(0.0087), sigma_p_a=jnp.asarray(0.05)
-    )
+    noisy = dataclasses.replace(sc.sensing, **{k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()})
     sc = dataclasses.replace(sc, sensing=noisy)
     old = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(noise_budget=0.02))
     stopped = simulate_rotorpy(sc, old, check=False)

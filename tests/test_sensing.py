@@ -26,8 +26,10 @@ from quadguard.scenario.file import dump_scenario, load_scenario
 from quadguard.scenario.spec import ControlSettings
 from quadguard.simulate import simulate, solve, to_result
 
+from conftest import ISSUE10_NOISE  # noqa: E402
+
 #: the noise of issue 10's target: 1 cm, 0.5 degree, 5 cm on the attacker
-TARGET = dict(sigma_p=0.01, sigma_Theta=np.deg2rad(0.5), sigma_p_a=0.05)
+TARGET = ISSUE10_NOISE
 
 
 def noisy(sc, rate=200.0, **kw):
