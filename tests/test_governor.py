@@ -212,3 +212,29 @@ def test_d11_removes_the_governed_loops_stop_while_the_attacker_passes_a_held_pa
     assert after.status == "completed"
     assert after.signals["ctrl_governor_g"].min() < 0.1  # it held s, as before
     assert min(float(after.signals[f"margin_{k}"].min()) for k in ("safety", "upper", "lower")) > 0
+
+
+@pytest.mark.study
+def test_d12_bounds_the_tube_rows_pull_that_turns_the_thrust_over_in_run_148():
+    """The issue sweep's run 148 (docs/deviations.md, D12), at 200 Hz with the output held:
+    D10 holds s while the attacker passes between the vehicle and the held path point; the
+    tube row's bound falls against a nearly opposite safety row, and with the quadratic
+    penalty its pull moves alpha_v along the gap between them until the thrust turns over
+    at 5.17 s, every margin above 0.8 m. With the tube row's pull capped at 1 m/s the run
+    completes, every constraint kept."""
+    import dataclasses
+
+    from quadguard.scenario.spec import ControlSettings
+    from quadguard.simulate import simulate
+    from quadguard.study.sweep.runner import SweepConfig, prepare, run_scenario
+
+    sc = run_scenario(prepare(SweepConfig("paper", n=256, seed=0, vary=ISSUE_VARY, max_steps=200_000)), 148)
+    sc = dataclasses.replace(sc, control=ControlSettings(rate_hz=200.0))
+    before = simulate(sc, CompositeBarrier(governor=PathSpeedGovernor()), check=False)
+    assert before.status == "thrust_reversed" and 5.0 < before.t[-1] < 5.3
+    assert min(float(before.signals[f"margin_{k}"][-1]) for k in ("safety", "upper", "lower")) > 0.8
+    after = simulate(sc, CompositeBarrier(governor=PathSpeedGovernor(), tracking_cap=1.0), check=False)
+    assert after.status == "completed", after.message
+    assert after.signals["ctrl_tracking_slack"].max() > 1.0  # the cap bound: the row gave way
+    assert min(float(after.signals[f"margin_{k}"].min()) for k in ("safety", "upper", "lower")) > 0
+    assert after.signals["F"].max() < float(sc.plant.F_max)  # the demand within the vehicle's limit

@@ -64,3 +64,85 @@ def test_forward_derivative_matches_finite_differences():
     for i in range(b.shape[0]):
         e = jnp.zeros_like(b).at[i].set(h)
         np.testing.assert_allclose((f(x0, b + e) - f(x0, b - e)) / (2 * h), J_b[:, i], atol=1e-6)
+
+
+# --- capped soft rows (a Huber penalty): the tube row of D7 under D12 ----------------
+
+
+def _random_capped_qp(seed):
+    x0, A, b, w = _random_qp(seed)
+    r = np.random.default_rng(1000 + seed)
+    cap = np.where(np.isfinite(np.asarray(w)) & (r.random(A.shape[0]) < 0.8), r.uniform(0.05, 1.0, A.shape[0]), np.inf)
+    return x0, A, b - 1.0, w, jnp.asarray(cap)  # b lowered, so that caps bind often
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_capped_solution_satisfies_the_huber_kkt_conditions(seed):
+    """lambda_i = min(w_i delta_i, c_i) on a soft row: below its cap the row is the
+    quadratic one (w delta = lambda), at its cap it is saturated (w delta >= c, delta
+    its violation); stationarity, feasibility and complementarity as before."""
+    x0, A, b, w, cap = _random_capped_qp(seed)
+    sol = project_rows(x0, A, b, w, cap)
+    lam, delta, x = np.asarray(sol.multipliers), np.asarray(sol.slack), np.asarray(sol.x)
+    A_, b_, w_, c_ = np.asarray(A), np.asarray(b), np.asarray(w), np.asarray(cap)
+    np.testing.assert_allclose(x, np.asarray(x0) - A_.T @ lam, atol=1e-10)
+    soft = np.isfinite(w_)
+    assert np.all(lam[soft] <= c_[soft] + 1e-10)
+    free = soft & (lam < c_ - 1e-10)
+    np.testing.assert_allclose(delta[free] * w_[free], lam[free], atol=1e-10)
+    sat = soft & ~free
+    assert np.all(delta[sat] * w_[sat] >= c_[sat] - 1e-9)
+    assert np.all(delta[~soft] == 0.0)
+    row = A_ @ x - b_ - delta
+    assert np.all(row <= 1e-9) and np.all(lam >= 0.0)
+    np.testing.assert_allclose(lam * row, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_capped_solution_is_the_minimiser_of_the_huber_objective(seed):
+    """Against a general solver on the problem as stated: min 1/2 |x - x0|^2 + sum psi(max(0,
+    a x - b)) over the hard rows' polytope (psi the Huber penalty)."""
+    from scipy.optimize import minimize
+
+    x0, A, b, w, cap = (np.asarray(v) for v in _random_capped_qp(seed))
+    soft = np.isfinite(w)
+
+    def psi(d, wi, ci):
+        cf = np.where(np.isfinite(ci), ci, 0.0)  # an infinite cap: the quadratic penalty
+        return np.where(~np.isfinite(ci) | (wi * d <= ci), 0.5 * wi * d**2, cf * d - cf**2 / (2 * wi))
+
+    def f(x):
+        d = np.maximum(A[soft] @ x - b[soft], 0.0)
+        return 0.5 * np.sum((x - x0) ** 2) + np.sum(psi(d, w[soft], cap[soft]))
+
+    cons = [{"type": "ineq", "fun": (lambda x, i=i: b[i] - A[i] @ x)} for i in np.flatnonzero(~soft)]
+    ref = minimize(f, x0, constraints=cons, method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
+    sol = project_rows(jnp.asarray(x0), jnp.asarray(A), jnp.asarray(b), jnp.asarray(w), jnp.asarray(cap))
+    assert f(np.asarray(sol.x)) <= ref.fun + 1e-9
+    np.testing.assert_allclose(np.asarray(sol.x), ref.x, atol=1e-5)
+
+
+def test_a_capped_row_pulls_at_most_its_cap_however_far_its_bound_falls():
+    """A soft row against a nearly opposite hard row (the tube row against safety, 170
+    degrees apart): with the quadratic penalty x runs off along the gap between them as
+    the soft bound falls; with a cap, x stops moving, and its derivative in that bound
+    is zero."""
+    th = np.deg2rad(170.0)
+    A = jnp.array([[1.0, 0.0], [np.cos(th), np.sin(th)]])
+    x0, w, cap = jnp.zeros(2), jnp.array([1.0, jnp.inf]), jnp.array([0.5, jnp.inf])
+    far = [float(jnp.linalg.norm(project_rows(x0, A, jnp.array([-bb, 0.0]), w).x)) for bb in (1.0, 10.0, 100.0)]
+    assert far[2] > 40.0 * far[0]  # the quadratic pull grows with the bound
+    capped = [project_rows(x0, A, jnp.array([-bb, 0.0]), w, cap).x for bb in (10.0, 100.0)]
+    np.testing.assert_allclose(capped[0], capped[1], atol=1e-12)
+    assert float(jnp.linalg.norm(capped[0])) <= 2 * 0.5 + 1e-12
+    J = jax.jacfwd(lambda bb: project_rows(x0, A, jnp.array([bb, 0.0]), w, cap).x)(-10.0)
+    np.testing.assert_array_equal(np.asarray(J), 0.0)
+
+
+def test_infinite_caps_are_the_quadratic_penalty_bitwise():
+    for seed in range(10):
+        x0, A, b, w = _random_qp(seed)
+        plain = project_rows(x0, A, b, w)
+        capped = project_rows(x0, A, b, w, jnp.full(A.shape[0], jnp.inf))
+        np.testing.assert_array_equal(np.asarray(plain.x), np.asarray(capped.x))
+        np.testing.assert_array_equal(np.asarray(plain.slack), np.asarray(capped.slack))

@@ -163,6 +163,10 @@ class CompositeBarrier(AbstractController):
             (``c_a = 1/h_min``, the reserve kept from Omega_a, 1/m).
         tracking_softness: D7's weight of the tracking row's slack, against a m/s of
             velocity; the safety row is hard.
+        tracking_cap: D12, m/s: the most the tracking row may move the velocity
+            reference along its normal (a cap on its multiplier, a Huber penalty on its
+            slack: :func:`~quadguard.control.qp.project_rows`); ``None``: no cap, D7's
+            quadratic penalty.
         yield_path_speed: D7's QP also chooses the path-speed reference sigma (else
             sigma = v_d).
         attacker_authority: ``mu`` of D11 (``step1="rows"`` only): D7's tracking preference
@@ -184,6 +188,7 @@ class CompositeBarrier(AbstractController):
     growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
+    tracking_cap: float | None = eqx.field(static=True, default=None)
     yield_path_speed: bool = eqx.field(static=True, default=False)
     attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
@@ -396,6 +401,14 @@ class CompositeBarrier(AbstractController):
         with (g_s,i, G_2,i, -G_1,i) the gradients of eta_i^2/2, alpha_e the D1 law on the
         tracking barrier alone and w = |dp_d/ds|, so that sigma is weighed in m/s.
 
+        D12 (``tracking_cap``): the tube row's slack is priced by a Huber penalty, so its
+        multiplier, the distance it moves the reference along its normal, is at most the
+        cap. Where the two rows' normals are nearly opposite (the path point beyond the
+        attacker) and the tube row's bound falls, the quadratic penalty's pull grows with
+        the bound and moves the reference along the narrow gap between the rows, at a
+        speed of the bound over the gap's width; the cap bounds that pull, and beyond it
+        the reference no longer depends on the tube row's bound (docs/deviations.md, D12).
+
         With N attackers the safety row is that of their sum, eta_a^2/2 := sum_j
         eta_a,j^2/2 (|eta_a| the norm of (eta_a,1, ..., eta_a,N)), with G_1,a^T vhat_a and
         deltahat r(|G_1,a|) summed over the attackers. Bounding the sum bounds every
@@ -434,8 +447,9 @@ class CompositeBarrier(AbstractController):
         else:
             rows, x0, allowed = J_p, alpha_e, allowed - J_s * v_d
         scale = jnp.sqrt(jnp.sum(rows**2, axis=1) + eps_r**2)
+        cap = None if self.tracking_cap is None else jnp.array([self.tracking_cap, jnp.inf])
         sol = project_rows(
-            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf])
+            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf]), soft_cap=cap
         )
         sigma = sol.x[3] / w if self.yield_path_speed else v_d
         return sol.x[:3], sigma, sol.slack[0]

@@ -1,12 +1,19 @@
 """Exact projection onto a few half-spaces: the small QPs of the controllers.
 
-    x* = argmin 1/2 |x - x0|^2 + 1/2 sum_i w_i delta_i^2
-         s.t.   a_i^T x <= b_i + delta_i        (soft row, weight w_i)
+    x* = argmin 1/2 |x - x0|^2 + sum_i psi_i(delta_i)
+         s.t.   a_i^T x <= b_i + delta_i        (soft row, weight w_i, cap c_i)
                 a_i^T x <= b_i                  (hard row, w_i = inf)
+
+    psi_i(delta) = w_i delta^2 / 2                        for w_i delta <= c_i
+                 = c_i delta - c_i^2 / (2 w_i)            beyond (Huber)
 
 A soft row is a hard row in the variable (x, sqrt(w) delta), with the extra column
 -1/sqrt(w_i); its Gram matrix then has 1/w_i added on the diagonal and stays positive
-definite. With m rows there are 2^m active sets. For each one the KKT system is solved
+definite. Its multiplier is lambda_i = psi_i'(delta_i) = min(w_i delta_i, c_i): a cap
+c_i (``soft_cap``; infinite by default, the quadratic penalty) bounds how far the row
+moves x, |x - x0| along a_i at most c_i, however far its b_i falls. Beyond the cap the
+row is *saturated*: lambda_i = c_i is a constant, and x no longer depends on b_i.
+With m rows there are 2^m active sets (3^m with caps: inactive, active, saturated). For each one the KKT system is solved
 in closed form; the optimum is the active set whose multipliers are non-negative and
 whose point satisfies every row. The QP is strictly convex, so that point is unique and
 the solution is continuous, piecewise smooth in (x0, a, b); the active set is the one
@@ -63,30 +70,60 @@ def _solve(K: Float[Array, "m m"], r: Float[Array, " m"]) -> Float[Array, " m"]:
 
 
 def project_rows(
-    x0: Vec, A: Float[Array, "m n"], b: Float[Array, " m"], soft_weight: Float[Array, " m"] | None = None
+    x0: Vec,
+    A: Float[Array, "m n"],
+    b: Float[Array, " m"],
+    soft_weight: Float[Array, " m"] | None = None,
+    soft_cap: Float[Array, " m"] | None = None,
 ) -> RowsSolution:
     """Solve the QP above exactly. ``soft_weight[i] = inf`` (or ``soft_weight=None``
-    for all rows) makes row i hard. Hard rows must be linearly independent where
-    they are active together (for one hard row: a non-zero ``a``)."""
+    for all rows) makes row i hard. ``soft_cap[i]`` caps a soft row's multiplier
+    (``None``, or ``inf`` for a row: no cap; a hard row is never capped). Hard rows must
+    be linearly independent where they are active together (for one hard row: a
+    non-zero ``a``)."""
     m = A.shape[0]
     inv_w = jnp.zeros(m) if soft_weight is None else 1.0 / jnp.asarray(soft_weight, dtype=A.dtype)
     gram = A @ A.T + jnp.diag(inv_w)
-    residual = A @ x0 - b
+    if soft_cap is None:
+        states, cap, can_saturate = (0, 1), jnp.zeros(m), jnp.zeros(m, bool)
+    else:
+        cap_in = jnp.asarray(soft_cap, dtype=A.dtype)
+        can_saturate = jnp.isfinite(cap_in) & (inv_w > 0.0)
+        states, cap = (0, 1, 2), jnp.where(can_saturate, cap_in, 0.0)
 
     best_x, best_lam, best_v = x0, jnp.zeros(m), jnp.inf
-    for active in itertools.product((False, True), repeat=m):
-        fm = jnp.asarray(active, dtype=A.dtype)
-        # the active rows' KKT system, the inactive rows' multipliers pinned to zero
+    for combo in itertools.product(states, repeat=m):
+        fm = jnp.asarray([c == 1 for c in combo], dtype=A.dtype)  # active, multiplier free
+        sat = jnp.asarray([c == 2 for c in combo])  # saturated: multiplier at its cap
+        lam_sat = jnp.where(sat, cap, 0.0)
+        x_s = x0 - A.T @ lam_sat
+        # the active rows' KKT system at the saturated rows' fixed pull, the other
+        # multipliers pinned
         K = gram * jnp.outer(fm, fm) + jnp.diag(1.0 - fm)
-        lam = _solve(K, residual * fm)
+        lam = _solve(K, (A @ x_s - b) * fm) + lam_sat
         x = x0 - A.T @ lam
-        # how far this active set is from the KKT conditions: a negative multiplier or
-        # a violated row; <= 0 exactly for the optimum (which is unique)
-        v = jnp.maximum(jnp.max(-lam), jnp.max(A @ x - b - lam * inv_w))
+        # how far this state is from the KKT conditions: a negative multiplier, an
+        # active multiplier above its cap, a violated row (inactive or active), or a
+        # saturated row whose slack is inside the quadratic zone; <= 0 exactly for the
+        # optimum (which is unique: the objective is strictly convex)
+        excess = A @ x - b - lam * inv_w
+        v = jnp.max(
+            jnp.stack(
+                [
+                    -lam,
+                    jnp.where(sat, -excess, excess),
+                    jnp.where(can_saturate & (fm > 0), lam - cap, -jnp.inf),
+                    jnp.where(sat & ~can_saturate, jnp.inf, -jnp.inf),
+                ]
+            )
+        )
         better = v < best_v
         best_x, best_lam, best_v = jnp.where(better, x, best_x), jnp.where(better, lam, best_lam), jnp.minimum(v, best_v)
     lam = jnp.maximum(best_lam, 0.0)
-    return RowsSolution(x=best_x, multipliers=lam, slack=lam * inv_w, active=lam > 0.0)
+    # a saturated row's slack is its violation, a x - b (>= c / w); an active row's, lambda / w
+    saturated = can_saturate & (lam >= cap) & (cap > 0)
+    slack = jnp.where(saturated, jnp.maximum(A @ best_x - b, lam * inv_w), lam * inv_w)
+    return RowsSolution(x=best_x, multipliers=lam, slack=slack, active=lam > 0.0)
 
 
 # --- many hard rows: the dual active-set method ---------------------------------------
