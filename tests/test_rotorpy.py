@@ -183,3 +183,23 @@ def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
     assert held.ok, held.message
     for k in ("safety", "upper", "lower"):
         assert held.signals[f"margin_{k}"].min() > 0.03, k
+
+
+@pytest.mark.study
+def test_the_tube_row_slack_at_its_target_wins_back_rotorpy_seed_2():
+    """Issue 10's full case on RotorPy, seed 2 (noise and turbulence seeds 2): the
+    default's thrust turns over at the encounter (8.0 s), and the stop starts at a sample
+    whose measured d_e sits at the tube barrier's target 2 eps, where D7's tube row
+    turns its sign. With the tube row written as a CBF that is slack at the target (D13,
+    ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md)."""
+    import dataclasses
+
+    sc = load(PAPER_VEHICLE)
+    noisy = dataclasses.replace(sc.sensing, **{k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()}, seed=2)
+    sc = eqx.tree_at(lambda s: s.wind.seed, dataclasses.replace(sc, sensing=noisy), jnp.asarray(2, dtype=jnp.uint32))
+    stopped = simulate_rotorpy(sc, CompositeBarrier(), check=False)
+    assert stopped.status == "thrust_reversed" and 7.5 < stopped.t[-1] < 8.5
+    held = simulate_rotorpy(sc, CompositeBarrier(tube_bound="cbf"), check=False)
+    assert held.ok, held.message
+    for k in ("safety", "upper", "lower"):
+        assert held.signals[f"margin_{k}"].min() > 0.02, k

@@ -189,6 +189,7 @@ class CompositeBarrier(AbstractController):
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
     tracking_cap: float | None = eqx.field(static=True, default=None)
+    tube_bound: Literal["growth", "cbf"] = eqx.field(static=True, default="growth")
     yield_path_speed: bool = eqx.field(static=True, default=False)
     attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
@@ -439,6 +440,8 @@ class CompositeBarrier(AbstractController):
         authority = self.attacker_authority * (G_1[0] @ G_1[0])
         alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0], authority)
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
+        if self.tube_bound == "cbf":  # the tube row as a CBF on h = (c_e^2 - eta_e^2)/2: slack at the target
+            allowed = allowed.at[0].set(0.5 * gamma[0] * (c[0] ** 2 - eta[0] ** 2) + comp[0])
         if self.yield_path_speed:
             # the decision is (alpha_v, w sigma), w = |dp_d/ds|: the path speed in m/s
             w = jnp.sqrt(jnp.sum(jax.jacfwd(mission.path, argnums=0)(s, d_a) ** 2) + eps_r**2)
