@@ -163,6 +163,9 @@ class CompositeBarrier(AbstractController):
             (``c_a = 1/h_min``, the reserve kept from Omega_a, 1/m).
         tracking_softness: D7's weight of the tracking row's slack, against a m/s of
             velocity; the safety row is hard.
+        tube_bound: D7's bound on the tube row: ``"growth"``, gamma_e eta_e^2 (1 - |eta_e| / c_e),
+            which vanishes at the target eta_e = 0 (D7 as measured); or ``"cbf"`` (D13), the
+            usual CBF on (c_e^2 - eta_e^2)/2, gamma_e (c_e^2 - eta_e^2) / 2, slack at the target.
         tracking_cap: D12, m/s: the most the tracking row may move the velocity
             reference along its normal (a cap on its multiplier, a Huber penalty on its
             slack: :func:`~quadguard.control.qp.project_rows`); ``None``: no cap, D7's
@@ -199,6 +202,10 @@ class CompositeBarrier(AbstractController):
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
+        if self.tube_bound not in ("growth", "cbf"):
+            raise ValueError(f"CompositeBarrier.tube_bound must be 'growth' or 'cbf'; got {self.tube_bound!r}")
+        if self.tracking_cap is not None and not self.tracking_cap > 0:
+            raise ValueError(f"CompositeBarrier.tracking_cap must be positive or None; got {self.tracking_cap!r}")
         if self.attacker_velocity not in ("rbf", "observer"):
             raise ValueError(
                 f"CompositeBarrier.attacker_velocity must be 'rbf' or 'observer'; got {self.attacker_velocity!r}"
