@@ -28,6 +28,19 @@ from conftest import ISSUE10_NOISE  # noqa: E402
 PAPER_VEHICLE = "examples/paper-vehicle.toml"
 
 
+def _full_case(seed=None):
+    """Issue 10's full case: examples/paper-vehicle.toml with ISSUE10_NOISE; ``seed``, if
+    given, is the seed of both the noise and the turbulence."""
+    import dataclasses
+
+    sc = load(PAPER_VEHICLE)
+    noise = {k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()}
+    if seed is None:
+        return dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, **noise))
+    sc = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, **noise, seed=seed))
+    return eqx.tree_at(lambda s: s.wind.seed, sc, jnp.asarray(seed, dtype=jnp.uint32))
+
+
 def _quiet(sc):
     """The paper vehicle without wind and sensing noise."""
     sc = eqx.tree_at(lambda s: s.wind, sc, None)
@@ -169,14 +182,12 @@ def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
 
     from quadguard.control.observer import AttackerObserver
 
-    sc = load(PAPER_VEHICLE)
-    noisy = dataclasses.replace(sc.sensing, **{k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()})
-    sc = dataclasses.replace(sc, sensing=noisy)
+    sc = _full_case()
     old = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(noise_budget=0.02))
     stopped = simulate_rotorpy(sc, old, check=False)
     assert stopped.status == "thrust_reversed" and stopped.signals["margin_safety"].min() > 0
     assert 7.0 < stopped.t[-1] < 8.0
-    quiet = dataclasses.replace(sc, sensing=dataclasses.replace(noisy, sigma_p_a=jnp.asarray(0.0)))
+    quiet = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, sigma_p_a=jnp.asarray(0.0)))
     at_2 = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=2.0, noise_budget=None))
     assert simulate_rotorpy(quiet, at_2, check=False).ok
     held = simulate_rotorpy(sc, CompositeBarrier())
@@ -192,11 +203,7 @@ def test_the_tube_row_slack_at_its_target_wins_back_rotorpy_seed_2():
     whose measured d_e sits at the tube barrier's target 2 eps, where D7's tube row
     turns its sign. With the tube row written as a CBF that is slack at the target (D13,
     ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md)."""
-    import dataclasses
-
-    sc = load(PAPER_VEHICLE)
-    noisy = dataclasses.replace(sc.sensing, **{k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()}, seed=2)
-    sc = eqx.tree_at(lambda s: s.wind.seed, dataclasses.replace(sc, sensing=noisy), jnp.asarray(2, dtype=jnp.uint32))
+    sc = _full_case(seed=2)
     stopped = simulate_rotorpy(sc, CompositeBarrier(), check=False)
     assert stopped.status == "thrust_reversed" and 7.5 < stopped.t[-1] < 8.5
     held = simulate_rotorpy(sc, CompositeBarrier(tube_bound="cbf"), check=False)

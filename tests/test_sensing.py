@@ -28,9 +28,6 @@ from quadguard.simulate import simulate, solve, to_result
 
 from conftest import ISSUE10_NOISE  # noqa: E402
 
-#: the noise of issue 10's target: 1 cm, 0.5 degree, 5 cm on the attacker
-TARGET = ISSUE10_NOISE
-
 
 def noisy(sc, rate=200.0, **kw):
     return dataclasses.replace(sc, control=ControlSettings(rate_hz=rate), sensing=Sensing(**kw))
@@ -81,10 +78,10 @@ def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run():
     np.testing.assert_array_equal(plain.signals["F"], zero.signals["F"])
     # the seed is an array leaf: one compiled loop serves every seed
     run = eqx.filter_jit(solve)
-    raws = [run(noisy(sc, **TARGET, seed=s), ctrl) for s in (1, 1, 2)]
+    raws = [run(noisy(sc, **ISSUE10_NOISE, seed=s), ctrl) for s in (1, 1, 2)]
     np.testing.assert_array_equal(np.asarray(raws[0].ys.plant.p), np.asarray(raws[1].ys.plant.p))
     assert not np.allclose(np.asarray(raws[0].ys.plant.p), np.asarray(raws[2].ys.plant.p))
-    a = to_result(raws[0], noisy(sc, **TARGET, seed=1), ctrl)
+    a = to_result(raws[0], noisy(sc, **ISSUE10_NOISE, seed=1), ctrl)
     # the saved signals are what the controller saw: measured minus true has the noise's spread
     err = a.signals["p_a_measured"] - a.signals["p_a"]
     assert 0.8 * 0.05 < err.std() < 1.2 * 0.05
@@ -105,7 +102,7 @@ def test_the_observer_bandwidth_follows_the_declared_attacker_noise():
     assert np.log(w2 / w1) / np.log(4.0) == pytest.approx(-0.4, rel=1e-12)
     assert float(obs.bandwidth_for(1e-14)) == obs.bandwidth  # a tiny noise: capped at omega_max
     assert AttackerObserver(bandwidth=2.0, noise_budget=None).bandwidth_for(1.0) == 2.0
-    sc = noisy(scenarios.paper(duration=1.0), **TARGET, seed=0)
+    sc = noisy(scenarios.paper(duration=1.0), **ISSUE10_NOISE, seed=0)
     assert float(sc.knowledge.attacker_noise_density) == pytest.approx(0.05**2 * sc.control.period, rel=1e-12)
     assert float(scenarios.paper(duration=1.0).knowledge.attacker_noise_density) == 0.0
 
@@ -118,7 +115,7 @@ def test_attacker_noise_needs_a_slower_observer():
     forward, is differentiated noise: the run stops with its thrust turned over, safety
     kept. The default sizes the observer by the declared noise (1 rad/s here), and every
     constraint holds over the 20 s (docs/deviations.md, section 8)."""
-    sc = noisy(scenarios.paper(), **TARGET, seed=0)
+    sc = noisy(scenarios.paper(), **ISSUE10_NOISE, seed=0)
     fast = simulate(sc, dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=20.0, noise_budget=None)))
     assert fast.status == "thrust_reversed" and fast.signals["margin_safety"].min() > 0
     slow = simulate(sc, CompositeBarrier())
@@ -147,7 +144,7 @@ def test_sensing_needs_a_rate_and_whole_sample_delays(tmp_path, capsys):
 
 
 def test_sensing_table_round_trips(tmp_path):
-    sc = noisy(scenarios.paper(duration=1.0), **TARGET, seed=11, delay_samples=2)
+    sc = noisy(scenarios.paper(duration=1.0), **ISSUE10_NOISE, seed=11, delay_samples=2)
     text = dump_scenario(sc)
     assert "[sensing]" in text and "delay_s = 0.01" in text and "seed = 11" in text
     path = tmp_path / "s.toml"
@@ -161,11 +158,11 @@ def test_sensing_table_round_trips(tmp_path):
 def test_each_sweep_run_sees_its_own_noise():
     from quadguard.study.sweep.params import with_run_noise
 
-    sc = noisy(scenarios.paper(duration=1.0), **TARGET, seed=5)
+    sc = noisy(scenarios.paper(duration=1.0), **ISSUE10_NOISE, seed=5)
     seeds = [int(with_run_noise(sc, i).sensing.seed) for i in range(50)]
     assert len(set(seeds)) == 50  # independent streams, one per run
     assert int(with_run_noise(sc, 7).sensing.seed) == seeds[7]  # reproducible from (seed, index)
-    other = noisy(scenarios.paper(duration=1.0), **TARGET, seed=6)
+    other = noisy(scenarios.paper(duration=1.0), **ISSUE10_NOISE, seed=6)
     assert int(with_run_noise(other, 7).sensing.seed) != seeds[7]
     plain = scenarios.paper(duration=1.0)
     assert with_run_noise(plain, 3) is plain

@@ -13,9 +13,9 @@ definite. Its multiplier is lambda_i = psi_i'(delta_i) = min(w_i delta_i, c_i): 
 c_i (``soft_cap``; infinite by default, the quadratic penalty) bounds how far the row
 moves x, |x - x0| along a_i at most c_i, however far its b_i falls. Beyond the cap the
 row is *saturated*: lambda_i = c_i is a constant, and x no longer depends on b_i.
-With m rows there are 2^m active sets (3^m with caps: inactive, active, saturated). For each one the KKT system is solved
-in closed form; the optimum is the active set whose multipliers are non-negative and
-whose point satisfies every row. The QP is strictly convex, so that point is unique and
+With m rows there are 2^m active sets (3^m with caps: inactive, active, saturated).
+For each one the KKT system is solved in closed form; the optimum is the active set
+whose multipliers are non-negative and whose point satisfies every row. The QP is strictly convex, so that point is unique and
 the solution is continuous, piecewise smooth in (x0, a, b); the active set is the one
 nearest to the KKT conditions, so rounding never leaves it without an answer. ``jax.jacfwd`` through it
 gives the derivative of the active branch, which is what a backstepping design needs
