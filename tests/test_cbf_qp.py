@@ -385,6 +385,10 @@ def test_bad_gains_are_rejected_with_a_fix():
         CBFQP(thrust_to_weight=1.0, min_thrust_ratio=0.9)
     with pytest.raises(QuadguardError, match="fallback_weight must be positive"):
         CBFQP(fallback_weight=0.0)
+    with pytest.raises(QuadguardError, match="disturbance_bound must be >= 0"):
+        CBFQP(disturbance_bound=-0.1)
+    assert CBFQP().variant == "default" and CBFQP(disturbance_bound=0.0).variant == "nominal"
+    assert CBFQP(disturbance_bound=0.3).variant == "custom"
 
 
 def test_filter_leaves_nominal_input_unchanged_when_constraints_far(paper):
@@ -423,15 +427,15 @@ def _hddot_by_hand(scenario, ctrl, s, sdot, p, v, p_a, v_a, a_a, u):
     return h, hdot, hddot
 
 
-def _rows_by_differences(scenario, ctrl, s, sdot, p, v, p_a, v_a, a_a, u, step=1e-3):
-    """(h, h', h'') of every row along the quadratic motion with the commanded u, by
-    central differences of the barrier values alone (no jvp): an independent check of
-    the rows' derivatives, of the performance rows' especially."""
+def _rows_by_differences(scenario, ctrl, s, sdot, p, v, p_a, v_a, a_a, u, step=1e-3, d=np.zeros(3)):
+    """(h, h', h'') of every row along the quadratic motion with the commanded u (and an
+    unmodelled acceleration d), by central differences of the barrier values alone (no
+    jvp): an independent check of the rows' derivatives, of the performance rows' especially."""
     kn = scenario.knowledge
     m, g = float(kn.m), float(kn.g)
     v_d = float(kn.mission.speed(jnp.asarray(s), jnp.linalg.norm(p - p_a, axis=-1)))
     sddot = -float(kn.design.position.K_s) * (sdot - v_d)
-    pddot = g * np.array([0.0, 0.0, 1.0]) - u / m
+    pddot = g * np.array([0.0, 0.0, 1.0]) - u / m + d
 
     def h_at(tau):
         return np.asarray(
@@ -491,19 +495,66 @@ def test_output_satisfies_every_hocbf_inequality_whenever_feasible(paper, direct
     assert conditions[0] == pytest.approx(condition, rel=1e-5, abs=1e-4 * (1.0 + abs(hddot)))
     tol = 1e-4 * (1.0 + np.abs(Hddot))  # the finite differences' error
     m = float(paper.plant.m)
-    # the row residual is -m times the HOCBF condition (a_j^T u - b_j = -m (h'' + ...))
-    np.testing.assert_allclose(np.asarray(out.signals["qp_row_residual"]), -m * conditions, rtol=1e-4, atol=m * tol.max())
+    # the robust rows ask each condition to exceed rho |grad_p h_j|, so that it holds for
+    # every unmodelled acceleration d with |d| <= rho (h'' gains grad_p h_j^T d)
+    kn = paper.knowledge
+    grad = jax.jacfwd(CBFQP.barriers, argnums=2)(kn, jnp.asarray(s), jnp.asarray(p), jnp.asarray(p_a)[None])
+    margin = ctrl.disturbance_bound * np.linalg.norm(np.asarray(grad), axis=1)
+    assert ctrl.disturbance_bound == 0.1 and np.all(margin > 0.0)
+    # the row residual is -m times the condition less its margin (a_j^T u - b_j = -m (h'' + ... - rho |a_j|))
+    np.testing.assert_allclose(
+        np.asarray(out.signals["qp_row_residual"]), -m * (conditions - margin), rtol=1e-4, atol=m * tol.max()
+    )
     if float(out.signals["qp_infeasible"]) == 0.0:
-        assert condition >= -1e-9
-        assert np.all(conditions >= -tol)
+        assert condition >= margin[0] - 1e-9
+        assert np.all(conditions >= margin - tol)
         assert float(out.signals["cbf_residual"]) < 1e-9
     else:
         assert float(out.signals["cbf_residual"]) > 0.0
         violated = np.asarray(out.signals["qp_rows_violated"]) > 0.5
-        assert np.any(violated) and np.all(conditions[violated] < tol[violated])
+        assert np.any(violated) and np.all(conditions[violated] < margin[violated] + tol[violated])
     # thrust bounds hold in either case
     lo, hi = ctrl.thrust_box(paper.plant.m, paper.plant.g)
     assert np.all(u >= np.asarray(lo)) and np.all(u <= np.asarray(hi))
+
+
+@pytest.mark.parametrize("row", [1, 2])  # the upper and the lower wall
+def test_robust_rows_hold_under_the_worst_unmodelled_acceleration_and_nominal_rows_do_not(paper, row):
+    """A binding tube row, with the realised motion carrying the unmodelled acceleration
+    d = -rho grad_p h_j / |grad_p h_j| (the worst |d| <= rho for that row): the default's
+    robust row keeps its HOCBF condition along that motion, the nominal row (rho = 0)
+    breaks it by about rho |grad_p h_j|."""
+    s = 20.0
+    p_a = np.array([40.0, 40.0, 40.0])  # far: the tube is the only constraint near
+    kn = paper.knowledge
+    n = np.array([0.6, 0.0, 0.8])  # the offset's direction from the path point
+    gap = -0.02 if row == 1 else 0.02  # 2 cm inside the wall
+    p = np.zeros(3)
+    for _ in range(50):  # p_d and Omega_H depend on d_a, so on p: a fixed point
+        d_a = jnp.linalg.norm(jnp.asarray(p - p_a))[None]
+        width = float(kn.mission.bound_H(jnp.asarray(s), d_a)) if row == 1 else float(kn.mission.eps)
+        p = np.asarray(kn.mission.path(jnp.asarray(s), d_a)) + (width + gap) * n
+    assert float(CBFQP.barriers(kn, jnp.asarray(s), jnp.asarray(p), jnp.asarray(p_a)[None])[row]) == pytest.approx(0.02, abs=1e-9)
+    sdot = float(kn.mission.speed(jnp.asarray(s), d_a))  # s at its speed
+    # moving with the path point, and at 0.3 m/s towards the wall
+    v = np.asarray(jax.jacfwd(kn.mission.path)(jnp.asarray(s), d_a)) * sdot + (0.3 if row == 1 else -0.3) * n
+    v_a, a_a = np.zeros(3), np.zeros(3)
+    results = {}
+    for name, ctrl in CBFQP.variants().items():
+        state = _state(ctrl, paper, s=s, sdot=sdot, p_a_hat=p_a, v_a_hat=v_a, a_a_hat=a_a)
+        out = _call(ctrl, paper, jnp.asarray(p), jnp.asarray(v), jnp.asarray(p_a), state)
+        assert float(out.signals["qp_infeasible"]) == 0.0
+        assert float(out.signals["qp_rows_active"][row]) == 1.0  # the wall's row binds
+        grad = np.asarray(jax.jacfwd(CBFQP.barriers, argnums=2)(kn, jnp.asarray(s), jnp.asarray(p), jnp.asarray(p_a)[None]))[row]
+        rho = 0.1  # the default's bound, the same worst case for both
+        d = -rho * grad / np.linalg.norm(grad)
+        H, Hdot, Hddot = _rows_by_differences(paper, ctrl, s, sdot, p, v, p_a[None], v_a[None], a_a[None], np.asarray(out.u), d=d)
+        a1, a2 = ctrl.alpha_1, ctrl.alpha_2
+        results[name] = (Hddot + (a1 + a2) * Hdot + a1 * a2 * H)[row], rho * np.linalg.norm(grad), 1e-4 * (1.0 + abs(Hddot[row]))
+    cond, loss, tol = results["default"]
+    assert cond >= -tol
+    cond, loss, tol = results["nominal"]
+    assert cond == pytest.approx(-loss, abs=tol)  # on the row, less the worst d's share
 
 
 def test_controller_reports_infeasibility(paper):
@@ -655,6 +706,21 @@ def test_two_attacker_closed_loop_guards_every_row(paper):
     assert np.max(S["ctrl_cbf_residual"][feasible], initial=-np.inf) < 1e-9
     s = summary(r)
     assert s["min_safety_margin"] > 0.0 and s["min_upper_margin"] > 0.0 and s["min_lower_margin"] > 0.0
+
+
+@pytest.mark.study  # two 20-s paper runs, about a minute (make test-studies)
+def test_robust_rows_keep_the_tube_on_the_paper_run_where_the_nominal_rows_break_it():
+    """Issue 11: on the paper run the nominal rows (rho = 0) let the realised d_e cross
+    Omega_H by 7.3 mm with every row feasible (the attitude loop's lag); the default's
+    rows, robust to 0.1 m/s^2 of unmodelled acceleration, keep every constraint."""
+    sc = scenarios.paper()
+    nominal = summary(simulate(sc, CBFQP.variants()["nominal"]))
+    assert nominal["min_upper_margin"] == pytest.approx(-0.0073, abs=0.001)
+    robust = simulate(sc, CBFQP())
+    s = summary(robust)
+    assert robust.status == "completed"
+    assert s["min_safety_margin"] > 1.0 and s["min_upper_margin"] > 0.01 and s["min_lower_margin"] > 0.1
+    assert np.all(robust.signals["ctrl_qp_infeasible"] == 0.0)
 
 
 def test_nearly_dependent_rows_still_certify_infeasibility():

@@ -34,6 +34,23 @@ def test_parse_controllers():
         parse_controllers(["cbf_qp:printed"])
     with pytest.raises(QuadguardError, match="listed twice"):
         parse_controllers(["cbf_qp", "cbf_qp"])
+    # cbf_qp's variants: its robust rows (default) and the nominal ones
+    assert parse_controllers(["cbf_qp:nominal"]) == [ControllerSpec("cbf_qp", "nominal")]
+    with pytest.raises(QuadguardError, match="unknown variant 'nominal' of controller 'potential_field'; choose one of: default"):
+        parse_controllers(["potential_field:nominal"])
+
+
+def test_make_controller_builds_each_variant_and_refuses_a_foreign_one():
+    from quadguard.control import CBFQP, make_controller
+
+    assert make_controller("cbf_qp", "nominal") == CBFQP(disturbance_bound=0.0)
+    assert make_controller("cbf_qp") == CBFQP() and CBFQP().disturbance_bound == 0.1
+    ctrl = make_controller("cbf_qp", "nominal", observer_bandwidth=3.0)
+    assert ctrl.disturbance_bound == 0.0 and ctrl.observer_bandwidth == 3.0
+    with pytest.raises(QuadguardError, match="controller 'potential_field' has no variant 'printed'; choose one of: default"):
+        make_controller("potential_field", "printed")
+    with pytest.raises(QuadguardError, match="controller 'cbf_qp' has no variant 'printed'; choose one of: default, nominal"):
+        make_controller("cbf_qp", "printed")
 
 
 @pytest.fixture(scope="module")

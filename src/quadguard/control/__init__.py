@@ -28,10 +28,17 @@ __all__ = [
     "PotentialFieldState",
     "VARIANTS",
     "make_controller",
+    "variants_of",
 ]
 
 #: the composite-barrier variants' names, in the order of ``CompositeBarrier.variants()``
 VARIANTS = tuple(CompositeBarrier.variants())
+
+
+def variants_of(name: str) -> tuple[str, ...]:
+    """The variant names of the controller called ``name`` on the command line."""
+    cls = CONTROLLERS[name]
+    return tuple(cls.variants()) if hasattr(cls, "variants") else ("default",)
 
 
 def make_controller(name: str, variant: str = "default", observer_bandwidth: float | None = None):
@@ -62,8 +69,15 @@ def make_controller(name: str, variant: str = "default", observer_bandwidth: flo
                 "--observer-bandwidth needs 'default', 'lookahead', 'governed', 'disturbance', 'rows' or 'observer'"
             )
         return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth), noise_budget=None))
+    if variant not in variants_of(name):
+        raise QuadguardError(
+            f"controller '{name}' has no variant '{variant}'; choose one of: {', '.join(variants_of(name))}"
+        )
+    if name == "cbf_qp":
+        ctrl = CBFQP.variants()[variant]
+        if observer_bandwidth is None:
+            return ctrl
+        return dataclasses.replace(ctrl, observer_bandwidth=float(observer_bandwidth), observer_noise_budget=None)
     if observer_bandwidth is None:
         return CONTROLLERS[name]()
-    if name == "cbf_qp":
-        return CBFQP(observer_bandwidth=float(observer_bandwidth), observer_noise_budget=None)
     raise QuadguardError(f"controller '{name}' has no attacker observer; drop --observer-bandwidth")

@@ -15,8 +15,8 @@ through ``(s, p, p_a)``; along the closed loop::
     h_j'  = dh_j/ds sdot + grad_p h_j . pdot + sum_i grad_{p_a,i} h_j . pdot_a,i
     h_j'' = (the same differentiated once more, at pddot, sddot, pddot_a,i)
 
-with ``pddot = g e_z - u/m`` (eq 1, z down, ``u = F R e_z``; the unknown ``N_1/m``,
-at most 0.04 m/s^2 in the paper scenario, is left out) and ``sddot = -K_s (sdot -
+with ``pddot = g e_z - u/m + d`` (eq 1, z down, ``u = F R e_z``; ``d``, the acceleration
+the rows do not model, below) and ``sddot = -K_s (sdot -
 v_d(s, d_a))``, which does not depend on ``u``. For the safety row this is::
 
     h'' = e_a^T (pddot - a_a) + (|pdot - v_a|^2 - (e_a^T (pdot - v_a))^2) / d_a
@@ -33,7 +33,25 @@ gains::
     psi_0 = h_j,   psi_1 = h_j' + alpha_1 h_j,   require  psi_1' + alpha_2 psi_1 >= 0
     <=>  h_j'' + (alpha_1 + alpha_2) h_j' + alpha_1 alpha_2 h_j >= 0
     <=>  a_j^T u <= b_j,   a_j = grad_p h_j,
-         b_j = m (h_j''|_{u=0} + (alpha_1 + alpha_2) h_j' + alpha_1 alpha_2 h_j)
+         b_j = m (h_j''|_{u=0} + (alpha_1 + alpha_2) h_j' + alpha_1 alpha_2 h_j - rho |a_j|)
+
+Robust rows (``disturbance_bound = rho``, Jankovic 2018's robust CBF on the HOCBF).
+``d`` collects what the rows' model leaves out: ``N_1/m`` and the attitude loop's lag,
+``(u - F R e_z)/m`` (the vehicle produces its thrust along its current axis ``R e_z``,
+which follows the command's axis through (57)-(59) and (40)-(43)). ``d`` enters ``h_j''``
+as ``a_j^T d``, and ``a_j^T d >= -|a_j| rho`` whenever ``|d| <= rho``, so the
+``- rho |a_j|`` term makes ``psi_1' + alpha_2 psi_1 >= 0`` hold along the *realised* motion, not only for the
+command: then ``psi_1`` and ``h_j`` stay non-negative (Xiao & Belta 2019, Thm 4) as long
+as ``|d| <= rho``. The price is the tube: in steady state a row that binds holds ``h_j``
+at ``rho |a_j| / (alpha_1 alpha_2)`` or more, 2.5 cm per wall at the defaults.
+
+Why ``rho = 0.1 m/s^2``: on the paper run ``|N_1|/m <= 0.041`` (amplitudes 0.05, 0.05,
+0.15 N, m = 4 kg), and the lag's share along the upper row's gradient is at most
+0.051 m/s^2 while that row binds (14-17 s; measured with ``rho = 0``, 2026-12-19), so
+0.1 covers their sum. The guarantee is conditional on that bound: the lag reaches
+0.9 m/s^2 in the turns of the first 10 s, where no tube row binds, and the attacker
+observers' errors (``vhat_a``, ``ahat_a`` standing for ``v_a``, ``a_a``) are not covered.
+``rho = 0`` (variant ``nominal``) gives the rows of the nominal model.
 
 What the filter measures: the attacker positions ``p_a,i`` only. Their velocities
 ``v_a,i`` and accelerations ``a_a,i`` are *estimated from positions* by a third-order
@@ -133,16 +151,19 @@ tube ``eps < d_e < Omega_H`` narrows faster than those rates let ``h_upper`` and
 safety row (from 7.86 s, the upper row alone); the box-corner thrust of the fallback
 then drives the attitude loop's rhohat_J from 0.54 to 475 and the run stalls at 8.29 s
 (the step budget). With ``alpha_1 = alpha_2 = 2`` every row is feasible on every sample
-of the 20 s run (largest residual 7e-15 N) and the run completes in 1,995 steps, with
-margins 1.148 / -0.0073 / 0.115 m (the 7 mm upper violation, 14.8-17.9 s, is the
-realised thrust lagging the command through the attitude loop, not the QP). So the
+of the 20 s run (largest residual 7e-15 N). With the nominal rows (``rho = 0``) the run
+completes in 1,980 steps with margins 1.148 / -0.0073 / 0.115 m: the 7 mm upper
+violation, 14.8-17.9 s, is the realised thrust lagging the command through the attitude
+loop, not the QP. With the robust rows (``rho = 0.1``) it completes in 2,031 steps with
+margins 1.184 / 0.0167 / 0.117 m and peak thrust 46.0 N (``rho = 0.05``: 0.0046 m of
+upper margin; 0.2: 0.040 m; 0.5: 0.094 m in 2,752 steps, 49.2 N). So the
 defaults are 2 /s: 1 /s was chosen when M_3 guarded the safety row alone, and a filter
 that guards the performance tube must let its rows fall as fast as the tube narrows.
 
 The commanded ``u`` satisfies every HOCBF inequality (when feasible); the vehicle produces
 ``F R(Theta) e_z``, which lags it through the attitude loop (the same extraction
-(57)-(59) and adaptive loop (40)-(43) as M_1), so the guarantee is on the command,
-not on the realised thrust. ``terminates_on_violation = False``: the law stays
+(57)-(59) and adaptive loop (40)-(43) as M_1), so the guarantee on the realised motion
+holds while that lag and ``N_1/m`` stay within ``rho``. ``terminates_on_violation = False``: the law stays
 defined past a violation and the simulation runs on to the end.
 """
 
@@ -420,6 +441,7 @@ class CBFQP(AbstractController):
     observer_bandwidth: float = eqx.field(static=True, default=20.0)
     observer_noise_budget: float | None = eqx.field(static=True, default=NOISE_BUDGET)
     fallback_weight: float = eqx.field(static=True, default=1e6)
+    disturbance_bound: float = eqx.field(static=True, default=0.1)  # rho, m/s^2 (module docstring)
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)  # M_1's default loop (D2, D3, D5)
 
     name: ClassVar[str] = "cbf_qp"
@@ -430,6 +452,10 @@ class CBFQP(AbstractController):
         for field in ("k_p", "k_d", "alpha_1", "alpha_2", "thrust_to_weight", "observer_bandwidth", "fallback_weight"):
             if not getattr(self, field) > 0:
                 raise QuadguardError(f"CBFQP.{field} must be positive; got {getattr(self, field)} ({example})")
+        if not self.disturbance_bound >= 0:
+            raise QuadguardError(
+                f"CBFQP.disturbance_bound must be >= 0 (m/s^2, 0 for the nominal rows); got {self.disturbance_bound}"
+            )
         if self.observer_noise_budget is not None and not self.observer_noise_budget > 0:
             raise QuadguardError(
                 f"CBFQP.observer_noise_budget must be positive, or None for a fixed bandwidth; got {self.observer_noise_budget}"
@@ -441,9 +467,19 @@ class CBFQP(AbstractController):
                 f"{self.thrust_to_weight} ({example})"
             )
 
+    @classmethod
+    def variants(cls) -> dict[str, CBFQP]:
+        """The named variants (``quadguard run --controller cbf_qp --variant NAME``):
+        ``default`` (rows robust to ``rho = 0.1 m/s^2``) and ``nominal`` (``rho = 0``, the
+        rows on the nominal model, as M_3 was until 2026-12-19)."""
+        return {"default": cls(), "nominal": cls(disturbance_bound=0.0)}
+
     @property
     def variant(self) -> str:
-        return "default" if self == CBFQP() else "custom"
+        for name, ctrl in CBFQP.variants().items():
+            if ctrl == self:
+                return name
+        return "custom"
 
     def thrust_box(self, m: Scalar, g: Scalar) -> tuple[Vec3, Vec3]:
         """``(lo, hi)``: the box inscribed in ``|u| <= F_max`` with ``u_3 >= F_min``."""
@@ -500,7 +536,8 @@ class CBFQP(AbstractController):
         _, hddot0 = jax.jvp(hdot_fn, (s, p, p_a, sdot, v, v_a), (sdot, v, v_a, sddot, acc0, a_a))
         A = jax.jacfwd(h_fn, argnums=1)(s, p, p_a)  # (N + 2, 3): grad_p h_j; pddot = g e_z - u/m
         a1, a2 = self.alpha_1, self.alpha_2
-        b = m * (hddot0 + (a1 + a2) * hdot + a1 * a2 * h)
+        rho = self.disturbance_bound
+        b = m * (hddot0 + (a1 + a2) * hdot + a1 * a2 * h - rho * _norm(A))
         return CBFRows(A=A, b=b, h=h, hdot=hdot, psi1=hdot + a1 * h)
 
     # --- interface ----------------------------------------------------------------

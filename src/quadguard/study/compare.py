@@ -76,8 +76,7 @@ def parse_controllers(items: Sequence[str]) -> list[ControllerSpec]:
     Raises:
         QuadguardError: an unknown controller or variant, or a controller named twice.
     """
-    from quadguard.control import VARIANTS
-    from quadguard.control import CONTROLLERS
+    from quadguard.control import CONTROLLERS, variants_of
 
     specs: list[ControllerSpec] = []
     for item in items:
@@ -91,7 +90,7 @@ def parse_controllers(items: Sequence[str]) -> list[ControllerSpec]:
                     f"unknown controller '{name}' in --controllers; choose from: {', '.join(CONTROLLERS)} "
                     "(a variant as name:variant, e.g. composite_barrier:printed)"
                 )
-            allowed = VARIANTS if name == "composite_barrier" else ("default",)
+            allowed = variants_of(name)
             if variant not in allowed:
                 raise QuadguardError(
                     f"unknown variant '{variant}' of controller '{name}'; choose one of: {', '.join(allowed)}"
