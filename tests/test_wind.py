@@ -86,6 +86,30 @@ def test_mil_f_8785c_low_altitude_intensities():
         dryden_low_altitude("gusty", 10.0)
 
 
+def test_gust_scale_moves_light_turbulence_to_moderate_and_severe_exactly():
+    """gust_scale multiplies every sigma and leaves the lengths: light x 2 and x 3 have
+    MIL-F-8785C's moderate and severe filters, so the same gusts from the same seed, and
+    the stationary standard deviations scale with it (0 is calm)."""
+    for h in (10.0, 60.0):
+        light = Wind.dryden("light", h, seed=3)
+        for scale, name in ((2.0, "moderate"), (3.0, "severe")):
+            scaled, ref = dataclasses.replace(light, gust_scale=scale), Wind.dryden(name, h, seed=3)
+            for a, b in zip(scaled.filters(), ref.filters()):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=1e-15)
+            T = 0.005
+            Phi, Lq, C = scaled.discretise(T)
+            x = scaled.advance(scaled.initial_state(T), 7, Phi, Lq)
+            Phi_r, Lq_r, C_r = ref.discretise(T)
+            x_r = ref.advance(ref.initial_state(T), 7, Phi_r, Lq_r)
+            np.testing.assert_allclose(np.asarray(C @ x), np.asarray(C_r @ x_r), rtol=1e-12, atol=1e-14)
+        _, _, C0 = dataclasses.replace(light, gust_scale=0.0).filters()
+        assert np.all(np.asarray(C0) == 0.0)
+    w = dataclasses.replace(WIND, gust_scale=2.5)
+    Phi, Lq, C = (np.asarray(x) for x in w.discretise(0.01))
+    P = solve_discrete_lyapunov(Phi, Lq @ Lq.T)
+    np.testing.assert_allclose(np.sqrt(np.diag(C @ P @ C.T)), 2.5 * np.array([1.5, 1.2, 0.8]), rtol=1e-9)
+
+
 def test_drag_acts_on_the_velocity_relative_to_the_air():
     w = Wind(steady=(2.0, 0.0, 0.0), drag=0.25)
     np.testing.assert_allclose(np.asarray(w.drag_force(jnp.array([2.0, 0.0, 0.0]), jnp.zeros(3))), 0.0)
@@ -119,14 +143,18 @@ def test_wind_table_is_validated_and_round_trips(tmp_path, capsys):
     path.write_text(with_rate.replace('intensity = "light"\n', ""))
     assert cli.main(["scenario", "check", str(path)]) == 2
     assert "L_u" in capsys.readouterr().err
-    ok = base.replace("[solver]", '[control]\nrate_hz = 200.0\n\n[wind]\nintensity = "moderate"\nsteady = [1.0, 0.5, 0.0]\nseed = 4\n\n[solver]')
+    path.write_text(with_rate.replace('sigma_u = 1.0\n', "gust_scale = -1.0\n"))
+    assert cli.main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "gust_scale" in err and ">= 0" in err
+    ok = base.replace("[solver]", '[control]\nrate_hz = 200.0\n\n[wind]\nintensity = "moderate"\nsteady = [1.0, 0.5, 0.0]\ngust_scale = 1.5\nseed = 4\n\n[solver]')
     path.write_text(ok)
     sc = load_scenario(path)
     assert float(sc.wind.sigma_w) == pytest.approx(0.1 * 30 * 0.514444)
     text = dump_scenario(sc)
     path.write_text(text)
     back = load_scenario(path)
-    assert dump_scenario(back) == text and int(back.wind.seed) == 4
+    assert dump_scenario(back) == text and int(back.wind.seed) == 4 and float(back.wind.gust_scale) == 1.5
     np.testing.assert_allclose(np.asarray(back.wind.steady), [1.0, 0.5, 0.0])
 
 

@@ -21,6 +21,12 @@ Intensities (MIL-F-8785C, low altitude): W20, the wind at 20 ft, is 15 / 30 / 45
 for light / moderate / severe; at altitude h (ft, 10 < h < 1000) L_w = h,
 L_u = L_v = h / (0.177 + 0.000823 h)^1.2, sigma_w = 0.1 W20 and
 sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4.
+
+``gust_scale`` multiplies the turbulence (the filters' output, so every sigma) and
+leaves its scale lengths alone. Since the sigmas are linear in W20 and the lengths do
+not depend on it, light turbulence with ``gust_scale`` 2 and 3 is exactly MIL-F-8785C's
+moderate and severe at the same altitude: the one number a sweep or an envelope varies
+to move through the intensities (``wind.gust_scale=0,1,2,3``).
 """
 
 from __future__ import annotations
@@ -64,6 +70,8 @@ class Wind(eqx.Module):
     L_u, L_v, L_w: turbulence scale lengths, m.
     airspeed: V of the frozen-field hypothesis, m/s.
     drag: c_d of the drag force ``-c_d (v - w)``, N s/m.
+    gust_scale: multiplies the turbulence (module docstring): 2 and 3 turn light into
+        moderate and severe.
     seed: PRNG seed of the turbulence.
     """
 
@@ -76,6 +84,7 @@ class Wind(eqx.Module):
     L_w: Scalar = eqx.field(converter=f64, default=1.0)
     airspeed: Scalar = eqx.field(converter=f64, default=2.0)
     drag: Scalar = eqx.field(converter=f64, default=0.25)
+    gust_scale: Scalar = eqx.field(converter=f64, default=1.0)
     seed: Array = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.uint32), default=0)
 
     @classmethod
@@ -88,9 +97,10 @@ class Wind(eqx.Module):
         driven by three independent white noises of intensity pi."""
         V = self.airspeed
         bu, bv, bw = self.L_u / V, self.L_v / V, self.L_w / V
-        ku = self.sigma_u * jnp.sqrt(2.0 * self.L_u / (math.pi * V))
-        kv = self.sigma_v * jnp.sqrt(self.L_v / (math.pi * V))
-        kw = self.sigma_w * jnp.sqrt(self.L_w / (math.pi * V))
+        g = self.gust_scale
+        ku = g * self.sigma_u * jnp.sqrt(2.0 * self.L_u / (math.pi * V))
+        kv = g * self.sigma_v * jnp.sqrt(self.L_v / (math.pi * V))
+        kw = g * self.sigma_w * jnp.sqrt(self.L_w / (math.pi * V))
         z = jnp.zeros(())
         A = jnp.array(
             [

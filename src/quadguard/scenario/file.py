@@ -408,6 +408,7 @@ class WindTable(_Table):
     steady: Annotated[list[Finite], Field(min_length=3, max_length=3, description="a list of 3 finite numbers, m/s")] = [0.0, 0.0, 0.0]
     airspeed: Positive = 2.0
     drag: NonNegative = 0.25
+    gust_scale: NonNegative = 1.0
     seed: Seed = 0
 
     @model_validator(mode="after")
@@ -421,7 +422,7 @@ class WindTable(_Table):
         return self
 
     def build(self) -> Wind:
-        common = dict(steady=self.steady, airspeed=self.airspeed, drag=self.drag, seed=self.seed)
+        common = dict(steady=self.steady, airspeed=self.airspeed, drag=self.drag, gust_scale=self.gust_scale, seed=self.seed)
         if self.intensity not in (None, "none"):
             return Wind.dryden(self.intensity, self.altitude_m, **common)
         if self.sigma_u is not None:
@@ -1246,6 +1247,7 @@ def dump_scenario(scenario: Scenario, sweep: Mapping[str, str] | None = None) ->
         L.append(f"steady = {_toml_vec(w.steady, 'wind.steady', (3,))}  # m/s")
         L.append(f"airspeed = {f(w.airspeed, 'wind.airspeed')}  # m/s, of the frozen-field hypothesis")
         L.append(f"drag = {f(w.drag, 'wind.drag')}  # N s/m")
+        L.append(f"gust_scale = {f(w.gust_scale, 'wind.gust_scale')}  # multiplies the turbulence")
         L.append(f"seed = {int(w.seed)}")
     for i, c in enumerate(sc.obstacles):
         w = f"obstacles[{i}]"
