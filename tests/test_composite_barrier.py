@@ -290,6 +290,51 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     assert R <= bound + 1e-10, (R, bound)
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_identity_holds_with_d13s_tube_row(seed):
+    """D13 changes only the tube row's bound, so Step 1's alpha_v; the identity holds
+    for any alpha_v, with D13's as with D7's."""
+    ctrl = dataclasses.replace(VARIANTS["default"], tube_bound="cbf")
+    plant, p_a, st, pa_dot, N1 = random_state(400 + seed, ctrl, 1 + seed)
+    lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
+    assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_d13s_tube_row_holds_and_bounds_step1_as_theorem_5_1_needs(seed):
+    """D13: along sdot = sigma, pdot = alpha_v, pdot_a = vhat_a the tube barrier obeys
+    its CBF row, d/dt(eta_e^2/2) <= gamma_e (c_e^2 - eta_e^2)/2 - deltahat r(|G_1,e|), up
+    to the reported slack; the safety row is D7's; and Step 1's residual is bounded,
+    R <= (K_e - gamma_e/2) eta_e^2 + gamma_e c_e^2/2 + rho_a + 2 eps_r deltahat + slack,
+    which on |eta_e| <= c_e is at most rho_e' = gamma_e c_e^2/2 + max(0, K_e - gamma_e/2) c_e^2
+    (docs/deviations.md, D13): the form V' <= -kappa V + rho of Theorem 5.1."""
+    ctrl = dataclasses.replace(VARIANTS["default"], tube_bound="cbf")
+    n_att = 1 + seed % 3
+    plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
+    vo, vp = st.observer.v_a_hat, st.v_a_pred
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
+    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
+    _, terms_dot = terms_and_rate(ctrl, st.s, plant.p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
+    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a, vp, ctrl.lookahead)
+    G1_safe = jnp.sum(G1[1:], axis=0)
+    (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
+    dh = np.asarray(st.delta_hat)
+    r_e, r_a = float(dh @ np.asarray(rows_r(G1[0]))), float(dh @ np.asarray(rows_r(G1_safe)))
+    eta_e, eta_a = float(sf.eta_e), float(np.linalg.norm(np.asarray(sf.eta_a)))
+    assert float(jnp.sum(terms_dot[1:])) <= g_a * eta_a**2 * (1 - eta_a / c_a) - r_a + 1e-10
+    grad_e = jax.jacfwd(barrier.barrier_terms, argnums=2)(KN.mission, st.s, plant.p, p_a)
+    row_e = float(jnp.sqrt(grad_e[0] @ grad_e[0] + EPS_R**2))
+    slack = float(sf.slack) * row_e
+    assert float(terms_dot[0]) <= 0.5 * g_e * (c_e**2 - eta_e**2) - r_e + slack + 1e-10
+    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp))
+    K_e = float(GAINS.K_e)
+    bound = (K_e - g_e / 2) * eta_e**2 + g_e * c_e**2 / 2 + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
+    assert R <= bound + 1e-10, (R, bound)
+    if abs(eta_e) <= c_e:
+        rho_e = g_e * c_e**2 / 2 + max(0.0, K_e - g_e / 2) * c_e**2
+        assert bound <= rho_e + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack + 1e-10
+
+
 def test_per_barrier_gives_up_the_tube_not_safety_when_the_two_conflict():
     """p_d between the vehicle and the attacker, the vehicle 5 cm inside Omega_H and
     0.3 m outside Omega_a, the attacker closing at 3 m/s: backing away leaves the tube,
