@@ -194,7 +194,10 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
 IDENTITY_CASES = [
-    (v, seed, 1) for v in VARIANTS if v != "disturbance" for seed in ((0, 1) if v == "governed" else (0, 1, 2))
+    (v, seed, 1)
+    for v in VARIANTS
+    if v not in ("disturbance", "tube-cbf")  # D13 has its own identity test below
+    for seed in ((0, 1) if v == "governed" else (0, 1, 2))
 ] + [
     pytest.param("disturbance", 0, 1, marks=pytest.mark.study),
     ("default", 3, 2),
@@ -294,7 +297,8 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
 def test_identity_holds_with_d13s_tube_row(seed):
     """D13 changes only the tube row's bound, so Step 1's alpha_v; the identity holds
     for any alpha_v, with D13's as with D7's."""
-    ctrl = dataclasses.replace(VARIANTS["default"], tube_bound="cbf")
+    ctrl = VARIANTS["tube-cbf"]
+    assert ctrl == dataclasses.replace(VARIANTS["default"], tube_bound="cbf")
     plant, p_a, st, pa_dot, N1 = random_state(400 + seed, ctrl, 1 + seed)
     lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
     assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
@@ -308,7 +312,7 @@ def test_d13s_tube_row_holds_and_bounds_step1_as_theorem_5_1_needs(seed):
     R <= (K_e - gamma_e/2) eta_e^2 + gamma_e c_e^2/2 + rho_a + 2 eps_r deltahat + slack,
     which on |eta_e| <= c_e is at most rho_e' = gamma_e c_e^2/2 + max(0, K_e - gamma_e/2) c_e^2
     (docs/deviations.md, D13): the form V' <= -kappa V + rho of Theorem 5.1."""
-    ctrl = dataclasses.replace(VARIANTS["default"], tube_bound="cbf")
+    ctrl = VARIANTS["tube-cbf"]
     n_att = 1 + seed % 3
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
     vo, vp = st.observer.v_a_hat, st.v_a_pred

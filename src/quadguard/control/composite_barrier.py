@@ -272,6 +272,7 @@ class CompositeBarrier(AbstractController):
             "default": cls(),
             "lookahead": cls.with_lookahead(),
             "governed": cls(governor=PathSpeedGovernor()),
+            "tube-cbf": cls(tube_bound="cbf"),
             "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
