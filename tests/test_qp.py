@@ -146,3 +146,27 @@ def test_infinite_caps_are_the_quadratic_penalty_bitwise():
         capped = project_rows(x0, A, b, w, jnp.full(A.shape[0], jnp.inf))
         np.testing.assert_array_equal(np.asarray(plain.x), np.asarray(capped.x))
         np.testing.assert_array_equal(np.asarray(plain.slack), np.asarray(capped.slack))
+
+
+def test_rows_that_cannot_saturate_are_not_enumerated_and_the_answer_is_unchanged():
+    """With the caps and weights known at trace time (as the controllers pass them), a
+    hard or uncapped row has two states instead of three: D12's two rows take 6 states,
+    not 9, and the answer equals that of the full enumeration (caps traced)."""
+    for seed in range(12):
+        x0, A, b, w, cap = _random_capped_qp(seed)
+        full = jax.jit(project_rows)(x0, A, b, w, cap)  # caps traced: 3^m states
+        w_np, cap_np = np.asarray(w), np.asarray(cap)  # known at trace time
+        pruned = jax.jit(lambda x0, A, b: project_rows(x0, A, b, w_np, cap_np))(x0, A, b)
+        for a, c in zip(full, pruned):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-13, atol=1e-13)
+    x0, A, b = jnp.zeros(3), jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), jnp.array([-1.0, -1.0])
+    w, cap = np.array([4.0, np.inf]), np.array([1.0, np.inf])  # D12: a capped soft row and a hard one
+
+    def size(f, *args):
+        return len(jax.make_jaxpr(f)(*args).eqns)
+
+    pruned = size(lambda x0, A, b: project_rows(x0, A, b, w, cap), x0, A, b)
+    full = size(lambda x0, A, b, w, cap: project_rows(x0, A, b, w, cap), x0, A, b, jnp.asarray(w), jnp.asarray(cap))
+    plain = size(lambda x0, A, b: project_rows(x0, A, b, w), x0, A, b)
+    assert plain < pruned < full
+

@@ -66,6 +66,7 @@ from typing import ClassVar, Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from quadguard.control.attitude import AttitudeLoop, AttitudeState, robust_gain
@@ -458,9 +459,9 @@ class CompositeBarrier(AbstractController):
         else:
             rows, x0, allowed = J_p, alpha_e, allowed - J_s * v_d
         scale = jnp.sqrt(jnp.sum(rows**2, axis=1) + eps_r**2)
-        cap = None if self.tracking_cap is None else jnp.array([self.tracking_cap, jnp.inf])
+        cap = None if self.tracking_cap is None else np.array([self.tracking_cap, np.inf])  # known at trace time (project_rows)
         sol = project_rows(
-            x0, rows / scale[:, None], allowed / scale, soft_weight=jnp.array([self.tracking_softness, jnp.inf]), soft_cap=cap
+            x0, rows / scale[:, None], allowed / scale, soft_weight=np.array([self.tracking_softness, np.inf]), soft_cap=cap
         )
         sigma = sol.x[3] / w if self.yield_path_speed else v_d
         return sol.x[:3], sigma, sol.slack[0]

@@ -46,6 +46,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 Vec = Float[Array, " n"]
@@ -69,6 +70,14 @@ def _solve(K: Float[Array, "m m"], r: Float[Array, " m"]) -> Float[Array, " m"]:
     return jnp.linalg.solve(K, r)
 
 
+def _concrete(x) -> np.ndarray | None:
+    """``x`` as a NumPy array when it is not a tracer (its value known at trace time),
+    else ``None``."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    return np.broadcast_to(np.asarray(x, dtype=float), np.shape(x))
+
+
 def project_rows(
     x0: Vec,
     A: Float[Array, "m n"],
@@ -85,14 +94,26 @@ def project_rows(
     inv_w = jnp.zeros(m) if soft_weight is None else 1.0 / jnp.asarray(soft_weight, dtype=A.dtype)
     gram = A @ A.T + jnp.diag(inv_w)
     if soft_cap is None:
-        states, cap, can_saturate = (0, 1), jnp.zeros(m), jnp.zeros(m, bool)
+        states, cap, can_saturate = [(0, 1)] * m, jnp.zeros(m), jnp.zeros(m, bool)
     else:
         cap_in = jnp.asarray(soft_cap, dtype=A.dtype)
         can_saturate = jnp.isfinite(cap_in) & (inv_w > 0.0)
-        states, cap = (0, 1, 2), jnp.where(can_saturate, cap_in, 0.0)
+        cap = jnp.where(can_saturate, cap_in, 0.0)
+        # a row that can never saturate (hard, or uncapped) has two states, not three.
+        # That is known at trace time when the caps and weights are given as NumPy
+        # arrays or Python numbers (the controllers' are; a jnp operation inside a trace
+        # is staged, so its value is not known), and the states left out are never
+        # optimal, so the answer is the same
+        known_cap = _concrete(soft_cap)
+        known_w = np.full(m, np.inf) if soft_weight is None else _concrete(soft_weight)
+        if known_cap is None or known_w is None:
+            known = np.ones(m, bool)
+        else:
+            known = np.isfinite(known_cap) & np.isfinite(known_w)
+        states = [(0, 1, 2) if known[i] else (0, 1) for i in range(m)]
 
     best_x, best_lam, best_v = x0, jnp.zeros(m), jnp.inf
-    for combo in itertools.product(states, repeat=m):
+    for combo in itertools.product(*states):
         fm = jnp.asarray([c == 1 for c in combo], dtype=A.dtype)  # active, multiplier free
         sat = jnp.asarray([c == 2 for c in combo])  # saturated: multiplier at its cap
         lam_sat = jnp.where(sat, cap, 0.0)
