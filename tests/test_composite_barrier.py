@@ -196,7 +196,7 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 IDENTITY_CASES = [
     (v, seed, 1)
     for v in VARIANTS
-    if v not in ("disturbance", "tube-cbf")  # D13 has its own identity test below
+    if v not in ("disturbance", "tube-cbf", "eta-rate")  # D13 and D14 have their own identity tests below
     for seed in ((0, 1) if v == "governed" else (0, 1, 2))
 ] + [
     pytest.param("disturbance", 0, 1, marks=pytest.mark.study),
@@ -302,6 +302,74 @@ def test_identity_holds_with_d13s_tube_row(seed):
     plant, p_a, st, pa_dot, N1 = random_state(400 + seed, ctrl, 1 + seed)
     lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
     assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_identity_holds_with_d14s_preference(seed):
+    """D14 changes only the tracking preference, which enters Step 1's objective and
+    not its rows, so the identity holds with D14's alpha_v as with D7's."""
+    ctrl = VARIANTS["eta-rate"]
+    assert ctrl == dataclasses.replace(VARIANTS["default"], preference="eta")
+    plant, p_a, st, pa_dot, N1 = random_state(410 + seed, ctrl, 1 + seed)
+    lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
+    assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_d14_is_d1_with_lambda_scaled_by_eta_e(seed):
+    """D1's inverse on the normal eta_e grad eta_e with lambda^2 is, divided by eta_e, the
+    inverse on grad eta_e with lambda^2 / eta_e^2 (the attackers' authority and the
+    robust term divide alike). So D14 with lambda equals D7's preference with
+    lambda |eta_e|, state by state: a check of D14's gradients of eta_e and of its robust
+    term r(|G_1,e|) / eta_e written without the division."""
+    d14 = VARIANTS["eta-rate"]
+    plant, p_a, st, _, _ = random_state(420 + seed, d14, 1 + seed)
+    vo = st.observer.v_a_hat
+    sf = d14.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    lam = d14.regularisation * abs(float(sf.eta_e))
+    assert 0.01 < lam < 100.0
+    d1 = dataclasses.replace(VARIANTS["default"], regularisation=lam)
+    ref = d1.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    np.testing.assert_allclose(np.asarray(sf.alpha_v), np.asarray(ref.alpha_v), rtol=1e-11, atol=1e-12)
+
+
+def test_d14_removes_the_jump_of_step1s_answer_at_the_target():
+    """What D14 answers (docs/deviations.md, D14): D1's regularisation on eta_e grad eta_e,
+    lambda^2 / eta_e^2 on grad eta_e, takes the tracking preference back to a0 within
+    |eta_e| < lambda / |grad eta_e| (a few mm of d_e) of the target, and with it D7's
+    tube row turns active with its normal's sign. Across the target Step 1's answer then
+    has a Jacobian in p, which Step 2 feeds into u as H_p v, 60 times its size on either
+    side. With D14 it stays as it is on either side, and the tube row stays slack. The
+    vehicle on a line through the path point at s = 12, an attacker 3 m off closing at
+    1.2 m/s."""
+    s = jnp.asarray(12.0)
+    p_d0 = KN.mission.path(s, jnp.array([3.0]))
+    u = jnp.array([0.3, -0.5, 0.8]) / jnp.linalg.norm(jnp.array([0.3, -0.5, 0.8]))
+    w = jnp.cross(u, E_Z) / jnp.linalg.norm(jnp.cross(u, E_Z))
+    p_a = (p_d0 + 3.0 * w)[None]
+    va = jnp.array([[-1.0, 0.5, 0.3]])
+    W, dh = jnp.zeros((1, KN.design.rbf.n, 3)), jnp.zeros(1)
+    r = jnp.linspace(0.07, 0.13, 241)  # d_e through 2 eps = 0.1 m
+
+    @eqx.filter_jit
+    def scan(ctrl):
+        def at(r_):
+            p = p_d0 + r_ * u
+            sf = ctrl.stabilising_function(KN, s, p, p_a, W, dh, va)
+            H_p = jax.jacfwd(lambda q: ctrl.stabilising_function(KN, s, q, p_a, W, dh, va).alpha_v)(p)
+            return jnp.linalg.norm(H_p, 2), sf.eta_e, sf.slack
+
+        return jax.vmap(at)(r)
+
+    H_d1, eta, slack_d1 = (np.asarray(x) for x in scan(VARIANTS["default"]))
+    H_d14, eta_14, slack_d14 = (np.asarray(x) for x in scan(VARIANTS["eta-rate"]))
+    assert eta.min() < -1.0 and eta.max() > 0.3  # the line crosses the target
+    np.testing.assert_allclose(eta_14, eta)  # the same states (the preference is not in eta_e)
+    ends = max(H_d1[0], H_d1[-1])
+    assert H_d1.max() > 30.0 * ends and abs(eta[H_d1.argmax()]) < 0.05  # the jump, at the target
+    assert slack_d1.max() > 0.01  # D7's tube row active there
+    assert H_d14.max() <= 1.01 * max(H_d14[0], H_d14[-1])  # no jump
+    assert slack_d14.max() < 1e-3
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -177,18 +177,20 @@ def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
     observer's old noise budget (B = 0.02, 2 rad/s) the thrust turns over at the
     encounter, safety kept; without the attacker's noise (and the same 2 rad/s) the run
     completes, so the attacker's noise is the cause; with the default budget (1 rad/s)
-    every constraint holds over the 20 s (docs/deviations.md, section 8)."""
+    every constraint holds over the 20 s (docs/deviations.md, section 8), with D15's
+    position filter as without it."""
     import dataclasses
 
     from quadguard.control.observer import AttackerObserver
 
     sc = _full_case()
-    old = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(noise_budget=0.02))
+    unfiltered = CompositeBarrier.variants()["unfiltered"]  # as measured, before D15
+    old = dataclasses.replace(unfiltered, observer=AttackerObserver(noise_budget=0.02))
     stopped = simulate_rotorpy(sc, old, check=False)
     assert stopped.status == "thrust_reversed" and stopped.signals["margin_safety"].min() > 0
     assert 7.0 < stopped.t[-1] < 8.0
     quiet = dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, sigma_p_a=jnp.asarray(0.0)))
-    at_2 = dataclasses.replace(CompositeBarrier(), observer=AttackerObserver(bandwidth=2.0, noise_budget=None))
+    at_2 = dataclasses.replace(unfiltered, observer=AttackerObserver(bandwidth=2.0, noise_budget=None))
     assert simulate_rotorpy(quiet, at_2, check=False).ok
     held = simulate_rotorpy(sc, CompositeBarrier())
     assert held.ok, held.message
@@ -202,11 +204,33 @@ def test_the_tube_row_slack_at_its_target_wins_back_rotorpy_seed_2():
     default's thrust turns over at the encounter (8.0 s), and the stop starts at a sample
     whose measured d_e sits at the tube barrier's target 2 eps, where D7's tube row
     turns its sign. With the tube row written as a CBF that is slack at the target (D13,
-    ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md)."""
+    ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md).
+    Both as measured before D15, which removes the noisy sample and completes it too."""
+    import dataclasses
+
     sc = _full_case(seed=2)
-    stopped = simulate_rotorpy(sc, CompositeBarrier(), check=False)
+    unfiltered = CompositeBarrier.variants()["unfiltered"]
+    stopped = simulate_rotorpy(sc, unfiltered, check=False)
     assert stopped.status == "thrust_reversed" and 7.5 < stopped.t[-1] < 8.5
-    held = simulate_rotorpy(sc, CompositeBarrier(tube_bound="cbf"), check=False)
+    held = simulate_rotorpy(sc, dataclasses.replace(unfiltered, tube_bound="cbf"), check=False)
+    assert held.ok, held.message
+    for k in ("safety", "upper", "lower"):
+        assert held.signals[f"margin_{k}"].min() > 0.02, k
+
+
+@pytest.mark.study
+def test_the_position_filter_wins_back_rotorpy_seed_3_at_the_lower_wall():
+    """Issue 10's full case on RotorPy, seed 3: without D15 the run stops at 12.2 s. It
+    starts at 11.73 s, at a sample whose measured d_e is 0.0497 m, below eps, while the
+    true one is 0.075 m: there the measured eta_e changes sign (+150) and the thrust
+    demand is 2e5 N (1 cm of position noise against a lower reserve of 4.4 mm at the
+    tube row's ceiling). The default,
+    with D15's filter holding the estimate's noise to 1.5 mm, completes it with every
+    constraint kept (docs/deviations.md, D15)."""
+    sc = _full_case(seed=3)
+    stopped = simulate_rotorpy(sc, CompositeBarrier.variants()["unfiltered"], check=False)
+    assert not stopped.ok and stopped.signals["margin_safety"].min() > 0
+    held = simulate_rotorpy(sc, CompositeBarrier(), check=False)
     assert held.ok, held.message
     for k in ("safety", "upper", "lower"):
         assert held.signals[f"margin_{k}"].min() > 0.02, k

@@ -18,7 +18,7 @@ import pytest
 import quadguard  # noqa: F401  (x64)
 from quadguard import cli, scenarios
 from quadguard.control import CompositeBarrier
-from quadguard.control.observer import AttackerObserver
+from quadguard.control.observer import AttackerObserver, PositionFilter
 from quadguard.errors import ScenarioError
 from quadguard.model.rigid_body import PlantState
 from quadguard.model.sensing import DelayLine, Sensing
@@ -105,6 +105,60 @@ def test_the_observer_bandwidth_follows_the_declared_attacker_noise():
     sc = noisy(scenarios.paper(duration=1.0), **ISSUE10_NOISE, seed=0)
     assert float(sc.knowledge.attacker_noise_density) == pytest.approx(0.05**2 * sc.control.period, rel=1e-12)
     assert float(scenarios.paper(duration=1.0).knowledge.attacker_noise_density) == 0.0
+
+
+def test_the_position_filter_holds_its_estimate_to_the_budget_and_passes_a_clean_measurement():
+    """D15: phat_k = z_k + (1 - kappa)(phat_k^- - z_k), phat_(k+1)^- = phat_k + T v_k. On a
+    moving vehicle (velocity measured exactly) with white position noise sigma, the
+    estimate's error has the standard deviation sigma sqrt(kappa / (2 - kappa)), which
+    the gain law sets to B = eps / (3 (1 + c_e)) (1.5 mm for the paper's tube); at or
+    below B, kappa = 1 and the estimate is the measurement itself, bit for bit."""
+    f = PositionFilter()
+    eps, c_e = 0.05, 10.0
+    B = f.budget(eps, c_e)
+    assert B == pytest.approx(0.05 / 33.0, rel=1e-12)
+    assert float(f.gain(0.0, eps, c_e)) == 1.0 and float(f.gain(B, eps, c_e)) == 1.0
+    sigma, T, n = 0.01, 0.005, 40_000
+    kappa = float(f.gain(sigma, eps, c_e))
+    assert kappa == pytest.approx(2 * B**2 / (sigma**2 + B**2), rel=1e-12)
+    t = np.arange(n) * T
+    p = np.stack([np.sin(0.7 * t), np.cos(0.4 * t), 0.3 * t], axis=1)  # a smooth flight
+    v = np.stack([0.7 * np.cos(0.7 * t), -0.4 * np.sin(0.4 * t), 0.3 + 0 * t], axis=1)
+    z = p + sigma * np.random.default_rng(5).normal(size=p.shape)
+
+    def step(prior, zv):
+        est = f.update(zv[0], prior, kappa)
+        return est + T * zv[1], est
+
+    _, est = jax.lax.scan(step, jnp.asarray(p[0]), jnp.stack([jnp.asarray(z), jnp.asarray(v)], axis=1))
+    err = np.asarray(est)[2000:] - p[2000:]
+    assert err.std(axis=0) == pytest.approx(np.full(3, B), rel=0.06)  # the budget, not sigma
+    assert np.abs(err.mean(axis=0)).max() < 0.2 * B  # unbiased on a smooth flight
+    clean = f.update(jnp.asarray(z[3]), jnp.asarray(p[0]), 1.0)
+    np.testing.assert_array_equal(np.asarray(clean), z[3])
+    with pytest.raises(ValueError, match="reserve_share"):
+        PositionFilter(reserve_share=0.0)
+
+
+def test_the_position_filter_leaves_a_run_without_position_noise_to_the_bit():
+    """D15 exists only with a [sensing] table, and with no declared position noise it
+    passes the measurement through: the sampled run with sensing (attacker noise only)
+    is the same with the filter as without, to the bit; with 1 cm of position noise the
+    law runs on the estimate, and the scenario hands the controller sigma_p and T_s."""
+    sc = scenarios.paper(duration=0.5)
+    filt = CompositeBarrier()  # the default has D15
+    plain = CompositeBarrier.variants()["unfiltered"]
+    assert filt.position_filter == PositionFilter() and plain == dataclasses.replace(filt, position_filter=None)
+    run = eqx.filter_jit(solve)
+    quiet = noisy(sc, sigma_p_a=0.05, seed=3)
+    a, b = run(quiet, plain), run(quiet, filt)
+    assert b.ys.controller.p_hat is not None and a.ys.controller.p_hat is None
+    np.testing.assert_array_equal(np.asarray(a.ys.plant.p), np.asarray(b.ys.plant.p))
+    loud = noisy(sc, sigma_p=0.01, seed=3)
+    assert float(loud.knowledge.position_noise) == 0.01 and float(loud.knowledge.sample_period) == 0.005
+    c, d = run(loud, plain), run(loud, filt)
+    assert not np.array_equal(np.asarray(c.ys.plant.p), np.asarray(d.ys.plant.p))
+    assert filt.init(scenarios.paper(duration=0.5)).p_hat is None  # continuous: no filter
 
 
 @pytest.mark.slow

@@ -66,7 +66,7 @@ def make_controller(name: str, variant: str = "default", observer_bandwidth: flo
         if ctrl.attacker_velocity != "observer":
             raise QuadguardError(
                 f"variant '{variant}' estimates the attacker velocity with the RBF network and has no observer; "
-                "--observer-bandwidth needs 'default', 'lookahead', 'governed', 'tube-cbf', 'disturbance', 'rows' or 'observer'"
+                "--observer-bandwidth needs 'default', 'lookahead', 'governed', 'tube-cbf', 'eta-rate', 'unfiltered', 'disturbance', 'rows' or 'observer'"
             )
         return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth), noise_budget=None))
     if variant not in variants_of(name):

@@ -88,7 +88,7 @@ from quadguard.control.base import (
 from quadguard.control.disturbance import DisturbanceObserver
 from quadguard.control.governor import GovernorState, PathSpeedGovernor
 from quadguard.control.lookahead import LookAhead
-from quadguard.control.observer import AttackerObserver, ObserverState
+from quadguard.control.observer import AttackerObserver, ObserverState, PositionFilter
 from quadguard.control.qp import project_rows
 from quadguard.errors import InfeasibleScenarioError
 from quadguard.model.rigid_body import E_Z, PlantState
@@ -111,6 +111,7 @@ class CompositeBarrierState(eqx.Module):
     zeta_d: Vec3 | None = None  # disturbance observer (D8): dhat = zeta_d + L v; None without it
     v_a_pred: Float[Array, "N 3"] | None = None  # D9: the attacker velocity the prediction flies on
     governor: GovernorState | None = None  # D10: the path-speed governor (its factor g on v_d); None without it
+    p_hat: Vec3 | None = None  # D15: the position filter's prior for this sample; None without it
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -167,6 +168,12 @@ class CompositeBarrier(AbstractController):
         tube_bound: D7's bound on the tube row: ``"growth"``, gamma_e eta_e^2 (1 - |eta_e| / c_e),
             which vanishes at the target eta_e = 0 (D7 as measured); or ``"cbf"`` (D13), the
             usual CBF on (c_e^2 - eta_e^2)/2, gamma_e (c_e^2 - eta_e^2) / 2, slack at the target.
+        preference: D7's tracking preference alpha_e: ``"squared"``, D1's (with D11's
+            authority) regularised inverse of the decrease condition on eta_e^2/2, whose
+            normal eta_e grad eta_e vanishes at the target, so that the regularisation
+            takes the preference back to a0 in a band |eta_e| < lambda / |grad eta_e|
+            about it; or ``"eta"`` (D14), the same inverse of the same condition divided
+            by eta_e, on eta_e's own rate, whose normal grad eta_e does not vanish there.
         tracking_cap: D12, m/s: the most the tracking row may move the velocity
             reference along its normal (a cap on its multiplier, a Huber penalty on its
             slack: :func:`~quadguard.control.qp.project_rows`); ``None``: no cap, D7's
@@ -181,6 +188,11 @@ class CompositeBarrier(AbstractController):
         disturbance: D8, an observer of the external acceleration whose estimate the
             velocity loop cancels (:class:`~quadguard.control.disturbance.DisturbanceObserver`);
             ``None`` leaves it out (N_1 is then covered by muhat_m alone, as printed).
+        position_filter: D15, the vehicle's measured position through a complementary
+            filter with its measured velocity (:class:`~quadguard.control.observer.PositionFilter`),
+            with its gain from the declared position noise; it exists only where the
+            scenario has a ``[sensing]`` table (sampled-data control), and with no
+            declared position noise it passes the measurement through bit for bit.
         attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
 
@@ -194,15 +206,21 @@ class CompositeBarrier(AbstractController):
     tracking_softness: float = eqx.field(static=True, default=1.0)
     tracking_cap: float | None = eqx.field(static=True, default=None)
     tube_bound: Literal["growth", "cbf"] = eqx.field(static=True, default="growth")
+    preference: Literal["squared", "eta"] = eqx.field(static=True, default="squared")
     yield_path_speed: bool = eqx.field(static=True, default=False)
     attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
     disturbance: DisturbanceObserver | None = DisturbanceObserver()
     lookahead: LookAhead | None = None
     governor: PathSpeedGovernor | None = None
+    position_filter: PositionFilter | None = PositionFilter()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
+        if self.preference not in ("squared", "eta"):
+            raise ValueError(f"CompositeBarrier.preference must be 'squared' or 'eta'; got {self.preference!r}")
+        if self.preference == "eta" and self.step1 != "rows":
+            raise ValueError("CompositeBarrier.preference='eta' (D14) is D7's tracking preference: it needs step1='rows'")
         if self.tube_bound not in ("growth", "cbf"):
             raise ValueError(f"CompositeBarrier.tube_bound must be 'growth' or 'cbf'; got {self.tube_bound!r}")
         if self.tracking_cap is not None and not self.tracking_cap > 0:
@@ -236,6 +254,7 @@ class CompositeBarrier(AbstractController):
             step1="composite",
             disturbance=None,
             lookahead=None,
+            position_filter=None,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
@@ -243,23 +262,29 @@ class CompositeBarrier(AbstractController):
     def regularised(cls) -> CompositeBarrier:
         """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
         return cls(
-            barrier_weight=1.0, attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, attitude=AttitudeLoop()
+            barrier_weight=1.0,
+            attacker_velocity="rbf",
+            step1="composite",
+            disturbance=None,
+            lookahead=None,
+            position_filter=None,
+            attitude=AttitudeLoop(),
         )
 
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None)
+        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, position_filter=None)
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
-        """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11)."""
-        return cls(disturbance=None, attacker_authority=0.0)
+        """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11, D15)."""
+        return cls(disturbance=None, attacker_authority=0.0, position_filter=None)
 
     @classmethod
     def disturbance_observed(cls) -> CompositeBarrier:
-        """quadguard 0.4's default: D1-D8, D7's tracking preference without D11."""
-        return cls(attacker_authority=0.0)
+        """quadguard 0.4's default: D1-D8, D7's tracking preference without D11 (nor D15)."""
+        return cls(attacker_authority=0.0, position_filter=None)
 
     @classmethod
     def with_lookahead(cls) -> CompositeBarrier:
@@ -274,10 +299,12 @@ class CompositeBarrier(AbstractController):
             "lookahead": cls.with_lookahead(),
             "governed": cls(governor=PathSpeedGovernor()),
             "tube-cbf": cls(tube_bound="cbf"),
+            "eta-rate": cls(preference="eta"),
+            "unfiltered": cls(position_filter=None),
             "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
-            "observer": cls(step1="composite", disturbance=None, lookahead=None),
+            "observer": cls(step1="composite", disturbance=None, lookahead=None, position_filter=None),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }
@@ -340,9 +367,16 @@ class CompositeBarrier(AbstractController):
         predicting = self.predicts
         known = jnp.zeros(2)  # D9: each row's rate along the prediction filter, known exactly
         if self.step1 == "rows":  # the two rows' barriers (tracking; safety), their gradients and sums
+            eta_pref = self.preference == "eta"
+
             def rows_fn(s_, p_, pa_, vp_):
                 b = _row_barriers(barrier_terms(mission, s_, p_, pa_, vp_, self.lookahead))
-                return b, b
+                if not eta_pref:
+                    return b, b
+                # D14: the tracking row differentiated as eta_e itself, eta_e^2/2's gradient
+                # being eta_e times it (below)
+                geo_ = geometry(mission, s_, p_, pa_)
+                return jnp.stack([eta_e(geo_.d_e, geo_.Omega_H, mission.eps), b[1]]), b
 
             per_barrier, terms = jax.jacrev(rows_fn, argnums=(0, 1, 2, 3) if predicting else (0, 1, 2), has_aux=True)(
                 s, p, p_a, v_a_pred if predicting else None
@@ -351,6 +385,15 @@ class CompositeBarrier(AbstractController):
                 *per_barrier, J_vp = per_barrier
                 vp_dot = self.lookahead(v_a_pred, va_hat)
                 known = J_vp.reshape(2, -1) @ vp_dot.ravel()
+            if eta_pref:  # (d eta_e; d sum eta_a^2/2): the tracking row's gradients of eta_e, kept for D14
+                e_0 = eta_e(geo.d_e, geo.Omega_H, mission.eps)
+                eta_grads = tuple(J[0] for J in per_barrier[:3])
+                per_barrier = [J.at[0].multiply(e_0) for J in per_barrier]
+                if predicting:
+                    J_vp = J_vp.at[0].multiply(e_0)
+                    known = J_vp.reshape(2, -1) @ vp_dot.ravel()
+            else:
+                eta_grads = None
             J_s, J_p, J_pa = per_barrier
             bg = BarrierGradients(V_p=jnp.sum(terms), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0))
         else:
@@ -378,7 +421,9 @@ class CompositeBarrier(AbstractController):
             alpha_v = self._d1(a0, bg.G_2, N)
             sigma, slack = v_d, jnp.zeros(())
         else:
-            alpha_v, sigma, slack = self._rows(knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known)
+            alpha_v, sigma, slack = self._rows(
+                knowledge, s, geo.d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known, eta_grads
+            )
         return StabilisingFunction(
             alpha_v=alpha_v,
             sigma=sigma,
@@ -399,7 +444,7 @@ class CompositeBarrier(AbstractController):
         attackers' authority over the barrier, ``mu |G_1|^2``, in ``authority``."""
         return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2 + authority)
 
-    def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known):
+    def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known, eta_grads=None):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
 
             min  |alpha - alpha_e|^2 + w^2 (sigma - v_d)^2 + delta^2
@@ -446,8 +491,19 @@ class CompositeBarrier(AbstractController):
         # D11: the preference regularised by the attackers' authority over the tube barrier
         # (|G_1,e|^2 against the vehicle's |G_2,e|^2), so that it never asks for more than
         # |vhat_a| / (2 sqrt(mu)) to compensate the attackers' share of the tube's rate
-        authority = self.attacker_authority * (G_1[0] @ G_1[0])
-        alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0], authority)
+        if eta_grads is None:
+            authority = self.attacker_authority * (G_1[0] @ G_1[0])
+            alpha_e = self._d1(a0, J_p[0], -K[0] * eta[0] ** 2 - J_s[0] * v_d + comp[0], authority)
+        else:
+            # D14: the same condition divided by eta_e, eta_e' = -K_e eta_e + (its share
+            # divided by eta_e), on the normal grad eta_e, which does not vanish at the
+            # target; the robust term r(|G_1,e|) / eta_e written without the division
+            g_s, g_p, g_pa = eta_grads
+            g_1 = -g_pa.reshape(-1, 3)  # (N, 3): minus eta_e's gradient in each attacker's position
+            g1_sq = jnp.sum(g_1**2, axis=1)
+            robust_e = delta_hat @ (e_e * g1_sq / jnp.sqrt(e_e**2 * g1_sq + eps_r**2))
+            n = -K[0] * e_e - g_s * v_d + g_1.ravel() @ va_hat.ravel() - robust_e
+            alpha_e = self._d1(a0, g_p, n, self.attacker_authority * jnp.sum(g1_sq))
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.tube_bound == "cbf":  # the tube row as a CBF on h = (c_e^2 - eta_e^2)/2: slack at the target
             allowed = allowed.at[0].set(0.5 * gamma[0] * (c[0] ** 2 - eta[0] ** 2) + comp[0])
@@ -506,6 +562,7 @@ class CompositeBarrier(AbstractController):
             zeta_d=None if self.disturbance is None else self.disturbance.init(ic.v0),
             v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
             governor=None if self.governor is None else self.governor.init(n_att),
+            p_hat=None if self.position_filter is None or scenario.sensing is None else ic.p0,
         )
         return start_command_filter(self, scenario, state)
 
@@ -519,6 +576,14 @@ class CompositeBarrier(AbstractController):
     ) -> ControlOutput:
         mission, design = knowledge.mission, knowledge.design
         gains, eps_r, m, g = design.position, design.eps_r, knowledge.m, knowledge.g
+        if state.p_hat is not None:  # D15: the law runs on the filtered position
+            kappa = self.position_filter.gain(knowledge.position_noise, mission.eps, self.ceiling[0])
+            p_est = self.position_filter.update(plant.p, state.p_hat, kappa)
+            T_s = knowledge.sample_period
+            p_hat_dot = (p_est + T_s * plant.v - state.p_hat) / T_s  # the next prior, phat + T_s v
+            plant = eqx.tree_at(lambda pl: pl.p, plant, p_est)
+        else:
+            p_hat_dot = None
         p, v = plant.p, plant.v
         s, sdot, W_hat, delta_hat = state.s, state.sdot, state.W_hat, state.delta_hat
         k_p = self.k_p(knowledge)
@@ -640,6 +705,7 @@ class CompositeBarrier(AbstractController):
             zeta_d=zeta_d_dot,
             v_a_pred=vp_dot,
             governor=gov_dot,
+            p_hat=p_hat_dot,
         )
         signals = {
             "eta_e": sf.eta_e,

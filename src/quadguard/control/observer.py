@@ -81,3 +81,42 @@ class AttackerObserver(eqx.Module):
             v_a_hat=state.a_a_hat + 3.0 * w**2 * e,
             a_a_hat=w**3 * e,
         )
+
+
+class PositionFilter(eqx.Module):
+    """The vehicle's own position through a complementary filter with its measured
+    velocity, for sampled-data control with declared position noise (D15)::
+
+        phat_k = z_k + (1 - kappa) (phat_k^- - z_k),    phat_(k+1)^- = phat_k + T v_k
+
+    at each sample k, z_k the measured position and v_k the measured velocity. The
+    estimate's noise, for white position noise of standard deviation sigma, is
+    sigma sqrt(kappa / (2 - kappa)); holding it to ``B`` gives
+    ``kappa = 2 B^2 / (sigma^2 + B^2)`` (1, the measurement itself, where sigma <= B).
+
+    Attributes:
+        reserve_share: ``B`` as a share of the tube's lower reserve at its ceiling,
+            ``eps / (1 + c_e)`` (the distance from d_e = eps at which eta_e = -c_e, for
+            Omega_H >> eps): B = reserve_share eps / (1 + c_e), so that 1 / reserve_share
+            standard deviations of the estimate's noise fit in that reserve.
+    """
+
+    reserve_share: float = eqx.field(static=True, default=1.0 / 3.0)
+
+    def __check_init__(self):
+        if not 0.0 < self.reserve_share <= 1.0:
+            raise ValueError(f"PositionFilter.reserve_share must be in (0, 1]; got {self.reserve_share!r}")
+
+    def budget(self, eps, ceiling):
+        """``B``, m: the estimate's noise the filter allows."""
+        return self.reserve_share * eps / (1.0 + ceiling)
+
+    def gain(self, sigma, eps, ceiling):
+        """``kappa`` in (0, 1] for position noise of standard deviation ``sigma``."""
+        B = self.budget(eps, ceiling)
+        return jnp.minimum(1.0, 2.0 * B**2 / (sigma**2 + B**2))
+
+    def update(self, z: Vec3, prior: Vec3, kappa):
+        """The estimate at a sample: the measurement ``z`` corrected towards the prior
+        (``kappa = 1`` gives ``z`` itself, bit for bit)."""
+        return z + (1.0 - kappa) * (prior - z)

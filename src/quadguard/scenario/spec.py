@@ -358,16 +358,19 @@ class Cylinder(eqx.Module):
 
 
 class Knowledge(eqx.Module):
-    """What a controller may use: the mission, its design constants, m and g, and the
+    """What a controller may use: the mission, its design constants, m and g, the
     attacker sensor's declared noise density ``r = sigma_p_a^2 T_s`` (m^2 s: its position
     noise, white at the sample period; 0 for a perfect measurement), which the attacker
-    observer sizes its bandwidth by."""
+    observer sizes its bandwidth by, the vehicle's declared position noise ``sigma_p``
+    and the sample period (D15's position filter; 0 under continuous control)."""
 
     mission: Mission
     design: Design
     m: Scalar
     g: Scalar
     attacker_noise_density: Scalar = eqx.field(converter=f64, default=0.0)
+    position_noise: Scalar = eqx.field(converter=f64, default=0.0)  # sigma_p, m (D15's filter)
+    sample_period: Scalar = eqx.field(converter=f64, default=0.0)  # T_s, s; 0 for continuous control
 
 
 class Scenario(eqx.Module):
@@ -416,7 +419,16 @@ class Scenario(eqx.Module):
     def knowledge(self) -> Knowledge:
         period = self.control.period
         r = 0.0 if self.sensing is None or period is None else self.sensing.sigma_p_a**2 * period
-        return Knowledge(mission=self.mission, design=self.design, m=self.plant.m, g=self.plant.g, attacker_noise_density=r)
+        sigma_p = 0.0 if self.sensing is None else self.sensing.sigma_p
+        return Knowledge(
+            mission=self.mission,
+            design=self.design,
+            m=self.plant.m,
+            g=self.plant.g,
+            attacker_noise_density=r,
+            position_noise=sigma_p,
+            sample_period=0.0 if period is None else period,
+        )
 
     @property
     def save_times(self) -> np.ndarray:

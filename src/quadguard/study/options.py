@@ -31,7 +31,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         "--variant",
         default="default",
         choices=tuple(dict.fromkeys(VARIANTS + variants_of("cbf_qp"))),
-        help="composite-barrier variant: 'default' (D1-D8 with D11, docs/deviations.md), 'lookahead' (the default with D9, the look-ahead safety barrier), 'governed' (the default with D10, the path-speed governor), 'tube-cbf' (the default with D13, the tube row slack at its target), 'disturbance' (D1-D8, quadguard 0.4's default), 'rows' (D1-D7, quadguard 0.3's default), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'; cbf_qp variant: 'default' (its HOCBF rows robust to an unmodelled acceleration of 0.1 m/s^2) or 'nominal' (rows on the nominal model)",
+        help="composite-barrier variant: 'default' (D1-D8 with D11, and D15's position filter where position noise is declared; docs/deviations.md), 'unfiltered' (the default without D15), 'lookahead' (the default with D9, the look-ahead safety barrier), 'governed' (the default with D10, the path-speed governor), 'tube-cbf' (the default with D13, the tube row slack at its target), 'eta-rate' (the default with D14, the tracking preference on eta_e's own rate), 'disturbance' (D1-D8, quadguard 0.4's default), 'rows' (D1-D7, quadguard 0.3's default), 'weighted' (D1-D5, quadguard 0.2's default), 'observer' (D1-D6), 'regularised' (D1-D3, quadguard 0.1's default) or 'printed'; cbf_qp variant: 'default' (its HOCBF rows robust to an unmodelled acceleration of 0.1 m/s^2) or 'nominal' (rows on the nominal model)",
     )
     p.add_argument(
         "--observer-bandwidth",
