@@ -118,7 +118,12 @@ def test_capped_solution_is_the_minimiser_of_the_huber_objective(seed):
     cons = [{"type": "ineq", "fun": (lambda x, i=i: b[i] - A[i] @ x)} for i in np.flatnonzero(~soft)]
     ref = minimize(f, x0, constraints=cons, method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
     sol = project_rows(jnp.asarray(x0), jnp.asarray(A), jnp.asarray(b), jnp.asarray(w), jnp.asarray(cap))
-    assert f(np.asarray(sol.x)) <= ref.fun + 1e-9
+    # SLSQP may end a hair outside the hard rows (1e-8 on seed 11, with scipy 1.17), where
+    # f is lower; by weak duality f(x*) <= f(x) + lambda*^T (A x - b) for every x, so its
+    # value is credited with our multipliers times its violation
+    lam_hard = np.asarray(sol.multipliers)[~soft]
+    violation = np.maximum(A[~soft] @ ref.x - b[~soft], 0.0)
+    assert f(np.asarray(sol.x)) <= ref.fun + lam_hard @ violation + 1e-9
     np.testing.assert_allclose(np.asarray(sol.x), ref.x, atol=1e-5)
 
 
