@@ -193,8 +193,11 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 #: preference, with the studies: the identity holds for any alpha_v); several attackers for the law
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
+# opt-in variants that are each a compilation of 30-50 s, run with `make test-studies`:
+# D9 and D10, and `unfiltered`, whose arithmetic without a [sensing] table is the default's
+IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered")
 IDENTITY_CASES = [
-    (v, seed, 1)
+    pytest.param(v, seed, 1, marks=pytest.mark.study) if v in IDENTITY_STUDIES else (v, seed, 1)
     for v in VARIANTS
     if v not in ("disturbance", "tube-cbf", "eta-rate")  # D13 and D14 have their own identity tests below
     for seed in ((0, 1) if v == "governed" else (0, 1, 2))
@@ -293,7 +296,7 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     assert R <= bound + 1e-10, (R, bound)
 
 
-@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.study)])  # seed 1: two attackers, a compilation of its own
 def test_identity_holds_with_d13s_tube_row(seed):
     """D13 changes only the tube row's bound, so Step 1's alpha_v; the identity holds
     for any alpha_v, with D13's as with D7's."""
@@ -304,7 +307,7 @@ def test_identity_holds_with_d13s_tube_row(seed):
     assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
 
 
-@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.study)])  # seed 1: two attackers, a compilation of its own
 def test_identity_holds_with_d14s_preference(seed):
     """D14 changes only the tracking preference, which enters Step 1's objective and
     not its rows, so the identity holds with D14's alpha_v as with D7's."""
