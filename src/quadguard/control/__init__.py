@@ -60,13 +60,15 @@ def make_controller(name: str, variant: str = "default", observer_bandwidth: flo
     if name == "composite_barrier":
         if variant not in VARIANTS:
             raise QuadguardError(f"unknown variant '{variant}'; choose one of: {', '.join(VARIANTS)}")
-        ctrl = CompositeBarrier.variants()[variant]
+        variants = CompositeBarrier.variants()
+        ctrl = variants[variant]
         if observer_bandwidth is None:
             return ctrl
         if ctrl.attacker_velocity != "observer":
+            *others, last = (f"'{v}'" for v, c in variants.items() if c.attacker_velocity == "observer")
             raise QuadguardError(
                 f"variant '{variant}' estimates the attacker velocity with the RBF network and has no observer; "
-                "--observer-bandwidth needs 'default', 'lookahead', 'governed', 'tube-cbf', 'eta-rate', 'unfiltered', 'disturbance', 'rows' or 'observer'"
+                f"--observer-bandwidth needs {', '.join(others)} or {last}"
             )
         return dataclasses.replace(ctrl, observer=AttackerObserver(bandwidth=float(observer_bandwidth), noise_budget=None))
     if variant not in variants_of(name):

@@ -366,6 +366,8 @@ class CompositeBarrier(AbstractController):
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_a_obs)
         predicting = self.predicts
         known = jnp.zeros(2)  # D9: each row's rate along the prediction filter, known exactly
+        eta_grads = None  # D14: the tracking row's gradients of eta_e itself
+        e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         if self.step1 == "rows":  # the two rows' barriers (tracking; safety), their gradients and sums
             eta_pref = self.preference == "eta"
 
@@ -381,24 +383,17 @@ class CompositeBarrier(AbstractController):
             per_barrier, terms = jax.jacrev(rows_fn, argnums=(0, 1, 2, 3) if predicting else (0, 1, 2), has_aux=True)(
                 s, p, p_a, v_a_pred if predicting else None
             )
+            if eta_pref:  # (d eta_e; d sum eta_a^2/2): keep eta_e's gradients, then scale to eta_e^2/2's
+                eta_grads = tuple(J[0] for J in per_barrier[:3])
+                per_barrier = [J.at[0].multiply(e_e) for J in per_barrier]
             if predicting:
                 *per_barrier, J_vp = per_barrier
                 vp_dot = self.lookahead(v_a_pred, va_hat)
                 known = J_vp.reshape(2, -1) @ vp_dot.ravel()
-            if eta_pref:  # (d eta_e; d sum eta_a^2/2): the tracking row's gradients of eta_e, kept for D14
-                e_0 = eta_e(geo.d_e, geo.Omega_H, mission.eps)
-                eta_grads = tuple(J[0] for J in per_barrier[:3])
-                per_barrier = [J.at[0].multiply(e_0) for J in per_barrier]
-                if predicting:
-                    J_vp = J_vp.at[0].multiply(e_0)
-                    known = J_vp.reshape(2, -1) @ vp_dot.ravel()
-            else:
-                eta_grads = None
             J_s, J_p, J_pa = per_barrier
             bg = BarrierGradients(V_p=jnp.sum(terms), g_s=jnp.sum(J_s), G_2=J_p.sum(0), G_1=-J_pa.sum(0))
         else:
             bg = barrier_gradients(mission, s, p, p_a)
-        e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         if predicting:
             e_a = eta_a(safety_distance(mission, s, p, p_a, v_a_pred, self.lookahead, geo), geo.Omega_a)
         else:
