@@ -1,7 +1,9 @@
 """The four-rotor model: its allocation reproduces the wrench it allocates, hover is an
 equilibrium at m g / 4 per rotor, the moment arms have the body frame's signs, the
-per-rotor limit clips, the motor lag is first order with its time constant, and the
-paper run keeps every constraint through rotors with a 30-ms lag at 200 Hz."""
+per-rotor limit clips, the priority mixer keeps the collective thrust and the roll-pitch
+direction of a demand the rotors cannot deliver (and changes nothing of one they can),
+the motor lag is first order with its time constant, and the paper run keeps every
+constraint through rotors with a 30-ms lag at 200 Hz."""
 
 from __future__ import annotations
 
@@ -80,6 +82,67 @@ def test_moment_arms_have_the_body_frames_signs():
     assert 0 < float(tau[0]) <= 2 * 0.25 / np.sqrt(2) * float(r.T_max) + 1e-12
 
 
+def _demands(n, seed=0):
+    """Demands from hover-like to far beyond the rotors' reach (thrust 0-2.4 m g, roll and
+    pitch up to 20 N m, yaw up to 3 N m; the X rotors reach 6.9 and 0.63 N m at hover)."""
+    key = jax.random.PRNGKey(seed)
+    for k in range(n):
+        a, b, c = jax.random.uniform(jax.random.fold_in(key, k), (3, 3), minval=-1.0, maxval=1.0)
+        scale = 10.0 ** (2.0 * c[0] - 0.5)  # 0.03 to 3 times the reach
+        yield M * G * (1.2 + 1.2 * a[0]), jnp.array([6.9 * scale * b[0], 6.9 * scale * b[1], 0.63 * scale * b[2]])
+
+
+@pytest.mark.parametrize("layout", ["x", "+"])
+def test_priority_mixer_delivers_an_achievable_demand_as_the_allocation_does(layout):
+    clip, prio = rotors(layout), rotors(layout, mixer="priority")
+    n = 0
+    for F, tau in _demands(200):
+        if not bool(clip.saturated(F, tau)):
+            n += 1
+            np.testing.assert_allclose(np.asarray(prio.command(F, tau)), np.asarray(clip.allocate(F, tau)), rtol=0, atol=1e-12)
+    assert n > 20  # the draws reach both sides of the rotors' limits
+
+
+@pytest.mark.parametrize("layout", ["x", "+"])
+def test_priority_mixer_keeps_the_thrust_then_scales_roll_pitch_then_yaw(layout):
+    """A demand beyond the rotors: the rotors stay in [0, T_max]; the collective thrust
+    is the demand's, clipped to [0, 4 T_max]; the roll-pitch moment is alpha times the
+    demand's with alpha in [0, 1], and the yaw moment beta times with beta in [0, 1];
+    alpha is the largest the rotors allow with some yaw in [0, 1] (a 1% larger one
+    breaks a limit with every yaw scale), and beta the largest given that alpha. The clip mixer, on the same demands, loses
+    collective thrust."""
+    r, clip = rotors(layout, mixer="priority"), rotors(layout)
+    T_max = float(r.T_max)
+    n, lost = 0, []
+    for F, tau in _demands(200, seed=1):
+        if not bool(clip.saturated(F, tau)):
+            continue
+        n += 1
+        T = np.asarray(r.command(F, tau))
+        assert np.all((T >= -1e-12) & (T <= T_max + 1e-12))
+        F2, tau2 = (np.asarray(v) for v in r.wrench(jnp.asarray(T)))
+        np.testing.assert_allclose(F2, np.clip(float(F), 0.0, 4 * T_max), rtol=0, atol=1e-10)
+        rp, yaw = np.asarray(tau[:2]), float(tau[2])
+        alpha = float(np.dot(tau2[:2], rp) / np.dot(rp, rp))
+        np.testing.assert_allclose(tau2[:2], alpha * rp, rtol=0, atol=1e-10)
+        assert -1e-12 <= alpha <= 1 + 1e-12
+        beta = tau2[2] / yaw
+        assert -1e-12 <= beta <= 1 + 1e-12
+        F_c = jnp.asarray(np.clip(float(F), 0.0, 4 * T_max))
+        zero = jnp.zeros(())
+        T_rp = np.asarray(r.allocate(zero, jnp.array([rp[0], rp[1], 0.0])))
+        T_y = np.asarray(r.allocate(zero, jnp.array([0.0, 0.0, yaw])))
+        T_F = np.asarray(r.allocate(F_c, jnp.zeros(3)))
+        out = lambda T: np.any((T < -1e-12) | (T > T_max + 1e-12))  # noqa: E731
+        if alpha < 1 - 1e-9:
+            assert all(out(T_F + (1.01 * alpha + 1e-6) * T_rp + b * T_y) for b in np.linspace(0.0, 1.0, 101))
+        if beta < 1 - 1e-9:
+            assert out(T_F + alpha * T_rp + (1.01 * beta + 1e-6) * T_y)
+        lost.append(float(clip.wrench(clip.command(F, tau))[0]) - min(float(F), 4 * T_max))
+    assert n > 50
+    assert min(lost) < -1.0  # the clip mixer gives up collective thrust on some of them
+
+
 def test_motor_lag_is_first_order_with_its_time_constant():
     r = rotors(time_constant=0.03)
     T0, cmd = jnp.full(4, 5.0), jnp.array([6.0, 9.0, 12.0, 15.0])
@@ -132,3 +195,11 @@ def test_rotor_table_is_validated_and_round_trips(tmp_path, capsys):
     path.write_text(text.replace('layout = "+"', 'layout = "h"'))
     assert cli.main(["scenario", "check", str(path)]) == 2
     assert "layout" in capsys.readouterr().err
+    # the mixer: written, read back, and checked
+    assert 'mixer = "clip"' in text
+    path.write_text(text.replace('mixer = "clip"', 'mixer = "priority"'))
+    assert load_scenario(path).plant.rotors.mixer == "priority"
+    path.write_text(text.replace('mixer = "clip"', 'mixer = "airmode"'))
+    assert cli.main(["scenario", "check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "mixer" in err

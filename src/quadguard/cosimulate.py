@@ -25,6 +25,11 @@ Without a ``[plant.rotors]`` table the vehicle gets the rotors of
 carries gets the same :class:`~quadguard.model.rotors.Rotors`, so its outputs describe
 the vehicle that flew.
 
+RotorPy allocates ``cmd_ctbm`` by clipping each rotor, which is the ``"clip"`` mixer of
+:class:`~quadguard.model.rotors.Rotors`; with ``mixer = "priority"`` the command is
+desaturated by that mixer first and RotorPy receives the wrench of its rotor commands,
+which its allocation then delivers unclipped.
+
 The host-side loop costs about 2 ms per sample (RotorPy's ``solve_ivp`` call
 dominates), 10-20 s for the paper's 20 s at 200 Hz; it is a cross-check, not a sweep path.
 """
@@ -81,7 +86,10 @@ def _jitted_steps(scenario: Scenario, controller: AbstractController):
         out, flags, ctrl, line, seen = control_sample(scenario, controller, k, y, line)
         t_mid = k * T + T / 2
         gust, xw_next = (None, None) if wind is None else (C_w @ xw, wind.advance(xw, k, Phi_w, Lq_w))
-        return out.F, out.tau, flags, ctrl, line, seen, plant.N1(t_mid), plant.N2(t_mid), gust, xw_next
+        F, tau = out.F, out.tau
+        if plant.rotors.mixer != "clip":  # the vehicle's mixer, ahead of RotorPy's allocation
+            F, tau = plant.rotors.wrench(plant.rotors.command(F, tau))
+        return F, tau, flags, ctrl, line, seen, plant.N1(t_mid), plant.N2(t_mid), gust, xw_next
 
     @jax.jit
     def advance_attackers(p_a, p0, p1):

@@ -10,10 +10,29 @@ of rotation). So ``(F, tau) = A T`` with::
 
 for the ``"+"`` layout (rotors front, right, back, left at distance ``arm``) and the
 ``"x"`` layout (front-right, back-right, back-left, front-left, at 45 degrees). A is
-invertible for both, so a command is allocated as ``T_cmd = clip(A^-1 (F, tau), 0,
-T_max)``, each rotor follows its command with the lag ``T' = (T_cmd - T) / tau_m``, and
-the body receives ``A T``. With a rotor model the plant's total-thrust and torque limits
-are not used: the per-rotor limit replaces them. The controllers know none of this.
+invertible for both. Each rotor follows its command with the lag ``T' = (T_cmd - T) /
+tau_m``, and the body receives ``A T``. With a rotor model the plant's total-thrust and
+torque limits are not used: the per-rotor limit replaces them. The controllers know none
+of this.
+
+**The mixer** turns ``(F, tau)`` into the rotor commands ``T_cmd``; it is the vehicle's
+(its flight stack's), not the controller's. Two are modelled:
+
+* ``"clip"``: ``T_cmd = clip(A^-1 (F, tau), 0, T_max)``, each rotor on its own. Where a
+  torque asks more than the rotors have, the clipped rotors lose thrust that the others
+  do not make up: a torque transient becomes a loss of collective thrust (a 16-N m demand
+  on the paper's vehicle takes it from 48 N to 15-25 N, docs/deviations.md, section 8).
+* ``"priority"``: thrust first, then roll and pitch, then yaw (flight stacks' mixers
+  order their desaturation so too; PX4's, for one, gives up yaw before roll and pitch,
+  though it may also move the collective thrust, which this one never does). With ``T_F = A^-1 (clip(F, 0, 4 T_max), 0, 0, 0)``, ``T_rp = A^-1 (0, tau_x, tau_y, 0)``
+  and ``T_y = A^-1 (0, 0, 0, tau_z)``::
+
+      T_cmd = T_F + alpha T_rp + beta T_y,
+
+  ``alpha`` the largest scale in [0, 1] for which some ``beta`` in [0, 1] keeps every
+  rotor in ``[0, T_max]``, then ``beta`` the largest with that ``alpha``. An achievable
+  demand is delivered as it is (``alpha = beta = 1``); one that is not keeps its
+  collective thrust and the direction of its roll-pitch torque, and gives up yaw first.
 """
 
 from __future__ import annotations
@@ -31,6 +50,8 @@ Vec3 = Float[Array, "3"]
 Vec4 = Float[Array, "4"]
 
 Layout = Literal["x", "+"]
+Mixer = Literal["clip", "priority"]
+MIXERS: tuple[str, ...] = ("clip", "priority")
 
 
 class Rotors(eqx.Module):
@@ -41,6 +62,7 @@ class Rotors(eqx.Module):
         coefficients), m.
     time_constant: the motor lag tau_m, s (> 0).
     T_max: the largest thrust of one rotor, N.
+    mixer: ``"clip"`` or ``"priority"`` (module docstring).
     """
 
     layout: Layout = eqx.field(static=True)
@@ -48,6 +70,7 @@ class Rotors(eqx.Module):
     k_tau: Scalar = eqx.field(converter=f64)
     time_constant: Scalar = eqx.field(converter=f64)
     T_max: Scalar = eqx.field(converter=f64)
+    mixer: Mixer = eqx.field(static=True, default="clip")
 
     def positions(self) -> tuple[Vec4, Vec4, Vec4]:
         """``(x_i, y_i, s_i)`` of the four rotors."""
@@ -72,8 +95,35 @@ class Rotors(eqx.Module):
         return jnp.linalg.solve(self.allocation(), jnp.concatenate([F[None], tau]))
 
     def command(self, F: Scalar, tau: Vec3) -> Vec4:
-        """The rotor thrusts that deliver ``(F, tau)``, each clipped to ``[0, T_max]``."""
-        return jnp.clip(self.allocate(F, tau), 0.0, self.T_max)
+        """The rotor commands of the mixer for ``(F, tau)``, each in ``[0, T_max]``."""
+        if self.mixer == "clip":
+            return jnp.clip(self.allocate(F, tau), 0.0, self.T_max)
+        zero = jnp.zeros(())
+        T_F = self.allocate(jnp.clip(F, 0.0, 4.0 * self.T_max), jnp.zeros(3))
+        T_rp = self.allocate(zero, jnp.stack([tau[0], tau[1], zero]))
+        T_y = self.allocate(zero, jnp.stack([zero, zero, tau[2]]))
+        alpha, beta = self._priority_scales(T_F, T_rp, T_y)
+        return jnp.clip(T_F + alpha * T_rp + beta * T_y, 0.0, self.T_max)
+
+    def _priority_scales(self, T_F: Vec4, T_rp: Vec4, T_y: Vec4) -> tuple[Scalar, Scalar]:
+        """``(alpha, beta)``, lexicographically largest in [0, 1]^2 with every rotor of
+        ``T_F + alpha T_rp + beta T_y`` in [0, T_max]: a linear programme in the plane,
+        solved at the vertices of its polygon (the pairwise intersections of its twelve
+        lines; (0, 0) is one, feasible since ``T_F`` is)."""
+        n = jnp.concatenate([jnp.stack([T_rp, T_y], 1), -jnp.stack([T_rp, T_y], 1), jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])])
+        h = jnp.concatenate([self.T_max - T_F, T_F, jnp.array([1.0, 0.0, 1.0, 0.0])])
+        i, j = jnp.triu_indices(h.shape[0], 1)
+        A = jnp.stack([n[i], n[j]], 1)  # (pairs, 2, 2)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        ok = jnp.abs(det) > 1e-12 * (1.0 + jnp.abs(A).max())
+        d = jnp.where(ok, det, 1.0)
+        a = (h[i] * A[:, 1, 1] - A[:, 0, 1] * h[j]) / d
+        b = (A[:, 0, 0] * h[j] - h[i] * A[:, 1, 0]) / d
+        tol = 1e-9 * (1.0 + self.T_max)
+        feasible = ok & jnp.all(n @ jnp.stack([a, b]) <= h[:, None] + tol, axis=0)
+        alpha = jnp.max(jnp.where(feasible, a, 0.0))
+        beta = jnp.max(jnp.where(feasible & (a >= alpha - 1e-12), b, 0.0))
+        return jnp.clip(alpha, 0.0, 1.0), jnp.clip(beta, 0.0, 1.0)
 
     def saturated(self, F: Scalar, tau: Vec3) -> Array:
         """Whether ``(F, tau)`` asks some rotor for a thrust outside ``[0, T_max]``."""
@@ -92,3 +142,5 @@ class Rotors(eqx.Module):
     def __check_init__(self):
         if self.layout not in ("x", "+"):
             raise ValueError(f"Rotors.layout must be 'x' or '+'; got {self.layout!r}")
+        if self.mixer not in MIXERS:
+            raise ValueError(f"Rotors.mixer must be one of {MIXERS}; got {self.mixer!r}")
