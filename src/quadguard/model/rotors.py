@@ -99,31 +99,49 @@ class Rotors(eqx.Module):
         if self.mixer == "clip":
             return jnp.clip(self.allocate(F, tau), 0.0, self.T_max)
         zero = jnp.zeros(())
-        T_F = self.allocate(jnp.clip(F, 0.0, 4.0 * self.T_max), jnp.zeros(3))
-        T_rp = self.allocate(zero, jnp.stack([tau[0], tau[1], zero]))
-        T_y = self.allocate(zero, jnp.stack([zero, zero, tau[2]]))
+        wrenches = jnp.stack(  # columns: the thrust, the roll-pitch moment, the yaw moment
+            [
+                jnp.stack([jnp.clip(F, 0.0, 4.0 * self.T_max), zero, zero, zero]),
+                jnp.stack([zero, tau[0], tau[1], zero]),
+                jnp.stack([zero, zero, zero, tau[2]]),
+            ],
+            axis=1,
+        )
+        T_F, T_rp, T_y = jnp.linalg.solve(self.allocation(), wrenches).T
         alpha, beta = self._priority_scales(T_F, T_rp, T_y)
         return jnp.clip(T_F + alpha * T_rp + beta * T_y, 0.0, self.T_max)
 
     def _priority_scales(self, T_F: Vec4, T_rp: Vec4, T_y: Vec4) -> tuple[Scalar, Scalar]:
         """``(alpha, beta)``, lexicographically largest in [0, 1]^2 with every rotor of
-        ``T_F + alpha T_rp + beta T_y`` in [0, T_max]: a linear programme in the plane,
-        solved at the vertices of its polygon (the pairwise intersections of its twelve
-        lines; (0, 0) is one, feasible since ``T_F`` is)."""
-        n = jnp.concatenate([jnp.stack([T_rp, T_y], 1), -jnp.stack([T_rp, T_y], 1), jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])])
-        h = jnp.concatenate([self.T_max - T_F, T_F, jnp.array([1.0, 0.0, 1.0, 0.0])])
-        i, j = jnp.triu_indices(h.shape[0], 1)
-        A = jnp.stack([n[i], n[j]], 1)  # (pairs, 2, 2)
-        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-        ok = jnp.abs(det) > 1e-12 * (1.0 + jnp.abs(A).max())
-        d = jnp.where(ok, det, 1.0)
-        a = (h[i] * A[:, 1, 1] - A[:, 0, 1] * h[j]) / d
-        b = (A[:, 0, 0] * h[j] - h[i] * A[:, 1, 0]) / d
-        tol = 1e-9 * (1.0 + self.T_max)
-        feasible = ok & jnp.all(n @ jnp.stack([a, b]) <= h[:, None] + tol, axis=0)
-        alpha = jnp.max(jnp.where(feasible, a, 0.0))
-        beta = jnp.max(jnp.where(feasible & (a >= alpha - 1e-12), b, 0.0))
-        return jnp.clip(alpha, 0.0, 1.0), jnp.clip(beta, 0.0, 1.0)
+        ``T_F + alpha T_rp + beta T_y`` in [0, T_max] (``T_F`` in range).
+
+        Fourier-Motzkin: each rotor with ``y_i = (T_y)_i != 0`` bounds beta between two
+        lines in alpha, ``L_i(alpha) <= beta <= U_i(alpha)`` (with ``0 <= beta <= 1``
+        as one more pair); a rotor with ``y_i = 0`` bounds alpha alone. The alphas with
+        some feasible beta are those with ``L_i <= U_j`` for every pair, an interval
+        from 0, so alpha is the least of the pairs' upper ends, and beta is
+        ``min_j U_j(alpha)``."""
+        lo, hi = -T_F, self.T_max - T_F  # r_i alpha + y_i beta in [lo_i, hi_i]
+        scale = jnp.max(jnp.abs(T_y))
+        has_y = jnp.abs(T_y) > 1e-12 * (1.0 + scale)
+        y = jnp.where(has_y, T_y, 1.0)
+        # beta >= p_i + q_i alpha (lower) and beta <= P_i + Q_i alpha (upper), per rotor
+        b_lo, b_hi = jnp.where(y > 0, lo, hi) / y, jnp.where(y > 0, hi, lo) / y
+        q = -T_rp / y
+        big = jnp.inf
+        p = jnp.concatenate([jnp.where(has_y, b_lo, -big), jnp.zeros(1)])
+        P = jnp.concatenate([jnp.where(has_y, b_hi, big), jnp.ones(1)])
+        qa = jnp.concatenate([jnp.where(has_y, q, 0.0), jnp.zeros(1)])
+        # L_i <= U_j:  (q_i - q_j) alpha <= P_j - p_i, binding where q_i > q_j
+        slope = qa[:, None] - qa[None, :]
+        room = P[None, :] - p[:, None]
+        pairs = jnp.where(slope > 0, room / jnp.where(slope > 0, slope, 1.0), big)
+        # rotors without yaw bound alpha alone: r_i alpha in [lo_i, hi_i]
+        r = jnp.where(has_y, 0.0, T_rp)
+        alone = jnp.where(r > 0, hi / jnp.where(r > 0, r, 1.0), jnp.where(r < 0, lo / jnp.where(r < 0, r, 1.0), big))
+        alpha = jnp.clip(jnp.minimum(jnp.min(pairs), jnp.min(alone)), 0.0, 1.0)
+        beta = jnp.clip(jnp.min(P + qa * alpha), 0.0, 1.0)
+        return alpha, beta
 
     def saturated(self, F: Scalar, tau: Vec3) -> Array:
         """Whether ``(F, tau)`` asks some rotor for a thrust outside ``[0, T_max]``."""
