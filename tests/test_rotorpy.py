@@ -28,12 +28,15 @@ from conftest import ISSUE10_NOISE  # noqa: E402
 PAPER_VEHICLE = "examples/paper-vehicle.toml"
 
 
-def _full_case(seed=None):
+def _full_case(seed=None, mixer=None):
     """Issue 10's full case: examples/paper-vehicle.toml with ISSUE10_NOISE; ``seed``, if
-    given, is the seed of both the noise and the turbulence."""
+    given, is the seed of both the noise and the turbulence; ``mixer``, if given, replaces
+    the file's (``"clip"`` for the studies measured before the priority mixer)."""
     import dataclasses
 
     sc = load(PAPER_VEHICLE)
+    if mixer is not None:
+        sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, rotors=dataclasses.replace(sc.plant.rotors, mixer=mixer)))
     noise = {k: jnp.asarray(v) for k, v in ISSUE10_NOISE.items()}
     if seed is None:
         return dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, **noise))
@@ -167,6 +170,7 @@ def test_default_rotors_for_a_plant_without_a_rotor_table():
     rotors = with_rotorpy_rotors(sc).plant.rotors
     assert rotors.layout == "x" and np.isclose(float(rotors.T_max), float(sc.plant.F_max) / 4)
     assert np.isclose(float(rotors.time_constant), rp.DEFAULT_TIME_CONSTANT)
+    assert rotors.mixer == "priority"  # as examples/paper-vehicle.toml's
 
 
 @pytest.mark.slow
@@ -178,12 +182,12 @@ def test_the_attackers_noise_is_what_stops_issue_10s_full_case_on_rotorpy():
     encounter, safety kept; without the attacker's noise (and the same 2 rad/s) the run
     completes, so the attacker's noise is the cause; with the default budget (1 rad/s)
     every constraint holds over the 20 s (docs/deviations.md, section 8), with D15's
-    position filter as without it."""
+    position filter as without it. All with the clip mixer, as measured."""
     import dataclasses
 
     from quadguard.control.observer import AttackerObserver
 
-    sc = _full_case()
+    sc = _full_case(mixer="clip")
     unfiltered = CompositeBarrier.variants()["unfiltered"]  # as measured, before D15
     old = dataclasses.replace(unfiltered, observer=AttackerObserver(noise_budget=0.02))
     stopped = simulate_rotorpy(sc, old, check=False)
@@ -205,10 +209,11 @@ def test_the_tube_row_slack_at_its_target_wins_back_rotorpy_seed_2():
     whose measured d_e sits at the tube barrier's target 2 eps, where D7's tube row
     turns its sign. With the tube row written as a CBF that is slack at the target (D13,
     ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md).
-    Both as measured before D15, which removes the noisy sample and completes it too."""
+    Both as measured before D15, which removes the noisy sample and completes it too,
+    and before the priority mixer (clip)."""
     import dataclasses
 
-    sc = _full_case(seed=2)
+    sc = _full_case(seed=2, mixer="clip")
     unfiltered = CompositeBarrier.variants()["unfiltered"]
     stopped = simulate_rotorpy(sc, unfiltered, check=False)
     assert stopped.status == "thrust_reversed" and 7.5 < stopped.t[-1] < 8.5
@@ -226,11 +231,34 @@ def test_the_position_filter_wins_back_rotorpy_seed_3_at_the_lower_wall():
     demand is 2e5 N (1 cm of position noise against a lower reserve of 4.4 mm at the
     tube row's ceiling). The default,
     with D15's filter holding the estimate's noise to 1.5 mm, completes it with every
-    constraint kept, the lower margin the least (14.8 mm) (docs/deviations.md, D15)."""
-    sc = _full_case(seed=3)
+    constraint kept, the lower margin the least (14.8 mm) (docs/deviations.md, D15). Both
+    with the clip mixer, as measured."""
+    sc = _full_case(seed=3, mixer="clip")
     stopped = simulate_rotorpy(sc, CompositeBarrier.variants()["unfiltered"], check=False)
     assert not stopped.ok and stopped.signals["margin_safety"].min() > 0
     held = simulate_rotorpy(sc, CompositeBarrier(), check=False)
     assert held.ok, held.message
     for k in ("safety", "upper", "lower"):  # measured: the lower margin is the least, 0.0148 m
         assert held.signals[f"margin_{k}"].min() > 0.0, k
+
+
+@pytest.mark.slow
+@pytest.mark.study
+def test_the_priority_mixer_wins_back_the_rotorpy_seeds_that_the_clip_mixer_loses():
+    """Issue 10's full case on RotorPy with the default controller, seeds 5, 8 and 11:
+    with RotorPy's own allocation (the clip mixer) each stops near the encounter
+    (8.66-8.77 s, safety kept), where a torque beyond the rotors' reach pins them and the
+    delivered thrust falls below m g. With the file's priority mixer (thrust, then
+    roll-pitch, then yaw) each completes with every constraint kept and the delivered
+    thrust at most 1.5 m g (docs/deviations.md, sections 7 and 8)."""
+    ctrl = CompositeBarrier()
+    stopped = simulate_rotorpy(_full_case(seed=5, mixer="clip"), ctrl, check=False)
+    assert not stopped.ok and stopped.signals["margin_safety"].min() > 0
+    assert 8.0 < stopped.t[-1] < 9.5
+    for seed in (5, 8, 11):
+        held = simulate_rotorpy(_full_case(seed=seed), ctrl, check=False)
+        assert held.ok, (seed, held.message)
+        S = held.signals
+        for k in ("safety", "upper", "lower"):
+            assert S[f"margin_{k}"].min() > 0.0, (seed, k)
+        assert S["F_delivered"].max() < 1.5 * 4.0 * 9.81, seed

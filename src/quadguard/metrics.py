@@ -61,6 +61,7 @@ def saturation(result: SimulationResult) -> dict[str, Any]:
         out["thrust"]["time_saturated_s"] = None
         out["rotors"] = {
             "layout": plant.rotors.layout,
+            "mixer": plant.rotors.mixer,
             "T_max": _f(float(plant.rotors.T_max)),
             "time_constant_s": _f(float(plant.rotors.time_constant)),
             "time_saturated_s": float(np.count_nonzero(S["rotor_saturated"] > 0) * dt),
