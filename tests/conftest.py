@@ -47,3 +47,46 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+# --- the order of the modules: longest first ------------------------------------------
+# `make test` gives each module whole to one of two workers (--dist loadfile) in
+# collection order (--no-loadscope-reorder). With the longest modules first (the LPT rule
+# of scheduling), the last minutes are short modules on both workers rather than one long
+# module on one. tests/durations.json holds each module's measured seconds (setup, call
+# and teardown of its default-suite tests); a module missing from it goes last.
+# `make test-durations` measures them again (QUADGUARD_WRITE_DURATIONS names the file).
+import json  # noqa: E402
+import pathlib  # noqa: E402
+
+_DURATIONS = pathlib.Path(__file__).with_name("durations.json")
+
+
+def _module(nodeid: str) -> str:
+    return nodeid.split("::", 1)[0]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    weights = json.loads(_DURATIONS.read_text()) if _DURATIONS.exists() else {}
+    items.sort(key=lambda item: -float(weights.get(_module(item.nodeid), 0.0)))  # stable
+
+
+class _ModuleDurations:
+    """Sums each module's test durations on the controlling process and writes them."""
+
+    def __init__(self, path: str):
+        self.path, self.totals = pathlib.Path(path), {}
+
+    def pytest_runtest_logreport(self, report):
+        module = _module(report.nodeid)
+        self.totals[module] = self.totals.get(module, 0.0) + report.duration
+
+    def pytest_sessionfinish(self, session, exitstatus):
+        ordered = sorted(((k, round(v, 1)) for k, v in self.totals.items()), key=lambda kv: -kv[1])
+        self.path.write_text(json.dumps(dict(ordered), indent=1) + "\n")
+
+
+def pytest_configure(config):
+    path = os.environ.get("QUADGUARD_WRITE_DURATIONS")
+    if path and not hasattr(config, "workerinput"):  # the controller, not an xdist worker
+        config.pluginmanager.register(_ModuleDurations(path), "quadguard-module-durations")
