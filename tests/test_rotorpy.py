@@ -31,7 +31,7 @@ PAPER_VEHICLE = "examples/paper-vehicle.toml"
 def _full_case(seed=None, mixer=None):
     """Issue 10's full case: examples/paper-vehicle.toml with ISSUE10_NOISE; ``seed``, if
     given, is the seed of both the noise and the turbulence; ``mixer``, if given, replaces
-    the file's (``"clip"`` for the studies measured before the priority mixer)."""
+    the file's (``"clip"`` for the studies measured before the desaturating mixers)."""
     import dataclasses
 
     sc = load(PAPER_VEHICLE)
@@ -170,7 +170,7 @@ def test_default_rotors_for_a_plant_without_a_rotor_table():
     rotors = with_rotorpy_rotors(sc).plant.rotors
     assert rotors.layout == "x" and np.isclose(float(rotors.T_max), float(sc.plant.F_max) / 4)
     assert np.isclose(float(rotors.time_constant), rp.DEFAULT_TIME_CONSTANT)
-    assert rotors.mixer == "priority"  # as examples/paper-vehicle.toml's
+    assert rotors.mixer == "uniform"  # as examples/paper-vehicle.toml's
 
 
 @pytest.mark.slow
@@ -210,7 +210,7 @@ def test_the_tube_row_slack_at_its_target_wins_back_rotorpy_seed_2():
     turns its sign. With the tube row written as a CBF that is slack at the target (D13,
     ``tube_bound="cbf"``) the run completes, every constraint kept (docs/deviations.md).
     Both as measured before D15, which removes the noisy sample and completes it too,
-    and before the priority mixer (clip)."""
+    and before the desaturating mixers (clip)."""
     import dataclasses
 
     sc = _full_case(seed=2, mixer="clip")
@@ -244,13 +244,13 @@ def test_the_position_filter_wins_back_rotorpy_seed_3_at_the_lower_wall():
 
 @pytest.mark.slow
 @pytest.mark.study
-def test_the_priority_mixer_wins_back_the_rotorpy_seeds_that_the_clip_mixer_loses():
+def test_the_uniform_mixer_wins_back_the_rotorpy_seeds_that_the_clip_mixer_loses():
     """Issue 10's full case on RotorPy with the default controller, seeds 5, 8 and 11:
     with RotorPy's own allocation (the clip mixer) each stops near the encounter
     (8.66-8.77 s, safety kept), where a torque beyond the rotors' reach pins them and the
-    delivered thrust falls below m g. With the file's priority mixer (thrust, then
-    roll-pitch, then yaw) each completes with every constraint kept and the delivered
-    thrust at most 1.5 m g (docs/deviations.md, sections 7 and 8)."""
+    delivered thrust falls below m g. With the file's uniform mixer (the thrust kept, the
+    torque scaled as a whole) each completes with every constraint kept and the
+    delivered thrust at most 1.5 m g (docs/deviations.md, sections 7 and 8)."""
     ctrl = CompositeBarrier()
     stopped = simulate_rotorpy(_full_case(seed=5, mixer="clip"), ctrl, check=False)
     assert not stopped.ok and stopped.signals["margin_safety"].min() > 0

@@ -1,7 +1,8 @@
 """The four-rotor model: its allocation reproduces the wrench it allocates, hover is an
 equilibrium at m g / 4 per rotor, the moment arms have the body frame's signs, the
-per-rotor limit clips, the priority mixer keeps the collective thrust and the roll-pitch
-direction of a demand the rotors cannot deliver (and changes nothing of one they can),
+per-rotor limit clips, the priority and uniform mixers keep the collective thrust of a
+demand the rotors cannot deliver and the direction of its roll-pitch torque (priority)
+or of its whole torque (uniform), and change nothing of one they can deliver,
 the motor lag is first order with its time constant, and the paper run keeps every
 constraint through rotors with a 30-ms lag at 200 Hz."""
 
@@ -143,6 +144,35 @@ def test_priority_mixer_keeps_the_thrust_then_scales_roll_pitch_then_yaw(layout)
     assert min(lost) < -1.0  # the clip mixer gives up collective thrust on some of them
 
 
+@pytest.mark.parametrize("layout", ["x", "+"])
+def test_uniform_mixer_keeps_the_thrust_and_scales_the_torque_as_a_whole(layout):
+    """An achievable demand is delivered as allocated; one beyond the rotors keeps the
+    collective thrust (clipped to [0, 4 T_max]) and delivers alpha tau, alpha in [0, 1]
+    the largest the rotors allow (1% more breaks a limit)."""
+    clip, r = rotors(layout), rotors(layout, mixer="uniform")
+    T_max = float(r.T_max)
+    inside = beyond = 0
+    for F, tau in _demands(200, seed=2):
+        T = np.asarray(r.command(F, tau))
+        if not bool(clip.saturated(F, tau)):
+            inside += 1
+            np.testing.assert_allclose(T, np.asarray(clip.allocate(F, tau)), rtol=0, atol=1e-12)
+            continue
+        beyond += 1
+        assert np.all((T >= -1e-12) & (T <= T_max + 1e-12))
+        F2, tau2 = (np.asarray(v) for v in r.wrench(jnp.asarray(T)))
+        np.testing.assert_allclose(F2, np.clip(float(F), 0.0, 4 * T_max), rtol=0, atol=1e-10)
+        t = np.asarray(tau)
+        alpha = float(np.dot(tau2, t) / np.dot(t, t))
+        np.testing.assert_allclose(tau2, alpha * t, rtol=0, atol=1e-10)
+        assert -1e-12 <= alpha <= 1 + 1e-12
+        T_F = np.asarray(r.allocate(jnp.asarray(np.clip(float(F), 0.0, 4 * T_max)), jnp.zeros(3)))
+        T_tau = np.asarray(r.allocate(jnp.zeros(()), jnp.asarray(t)))
+        more = T_F + (1.01 * alpha + 1e-6) * T_tau
+        assert np.any((more < -1e-12) | (more > T_max + 1e-12))
+    assert inside > 20 and beyond > 50
+
+
 def test_motor_lag_is_first_order_with_its_time_constant():
     r = rotors(time_constant=0.03)
     T0, cmd = jnp.full(4, 5.0), jnp.array([6.0, 9.0, 12.0, 15.0])
@@ -197,8 +227,9 @@ def test_rotor_table_is_validated_and_round_trips(tmp_path, capsys):
     assert "layout" in capsys.readouterr().err
     # the mixer: written, read back, and checked
     assert 'mixer = "clip"' in text
-    path.write_text(text.replace('mixer = "clip"', 'mixer = "priority"'))
-    assert load_scenario(path).plant.rotors.mixer == "priority"
+    for mixer in ("priority", "uniform"):
+        path.write_text(text.replace('mixer = "clip"', f'mixer = "{mixer}"'))
+        assert load_scenario(path).plant.rotors.mixer == mixer
     path.write_text(text.replace('mixer = "clip"', 'mixer = "airmode"'))
     assert cli.main(["scenario", "check", str(path)]) == 2
     err = capsys.readouterr().err.strip()

@@ -26,9 +26,9 @@ carries gets the same :class:`~quadguard.model.rotors.Rotors`, so its outputs de
 the vehicle that flew.
 
 RotorPy allocates ``cmd_ctbm`` by clipping each rotor, which is the ``"clip"`` mixer of
-:class:`~quadguard.model.rotors.Rotors`; with ``mixer = "priority"`` the command is
-desaturated by that mixer first and RotorPy receives the wrench of its rotor commands,
-which its allocation then delivers unclipped.
+:class:`~quadguard.model.rotors.Rotors`; with a desaturating mixer (``"priority"``,
+``"uniform"``) the command is desaturated by it first and RotorPy receives the wrench of
+its rotor commands, which its allocation then delivers unclipped.
 
 The host-side loop costs about 2 ms per sample (RotorPy's ``solve_ivp`` call
 dominates), 10-20 s for the paper's 20 s at 200 Hz; it is a cross-check, not a sweep path.

@@ -17,9 +17,9 @@ pi about x, ``C = diag(1, -1, -1)``, in both the inertial and the body frame::
 **The vehicle.** :func:`vehicle_params` builds RotorPy's parameter dictionary from the
 scenario's plant: its m and J, and the rotor geometry of its ``[plant.rotors]`` (or,
 without one, the X layout of docs/deviations.md: arm 0.25 m, yaw-moment ratio 0.016 m,
-a rotor limit of F_max / 4, a 30-ms lag and the priority mixer). The rotors are listed
+a rotor limit of F_max / 4, a 30-ms lag and the uniform mixer). The rotors are listed
 in quadguard's order and turn the same ways, so RotorPy's allocation is quadguard's (a
-test checks it to 1e-12); with the priority mixer, :mod:`quadguard.cosimulate`
+test checks it to 1e-12); with a desaturating mixer, :mod:`quadguard.cosimulate`
 desaturates the command before RotorPy allocates it. The thrust coefficient is ``k_eta = 3e-5 N/(rad/s)^2``, so the rotor limit sets
 the largest rotor speed ``sqrt(T_max / k_eta)`` (809 rad/s for the paper's 19.6-N
 rotors). RotorPy's motor lag acts on rotor *speed*; for small steps it is quadguard's
@@ -133,7 +133,7 @@ def rotor_geometry(layout: str, arm: float) -> tuple[np.ndarray, np.ndarray]:
 def default_rotors(plant) -> Rotors:
     """The rotors of a plant without a ``[plant.rotors]`` table: docs/deviations.md's X
     layout (arm 0.25 m, yaw-moment ratio 0.016 m, 30-ms lag), each rotor ``F_max / 4``,
-    and the priority mixer of examples/paper-vehicle.toml."""
+    and the uniform mixer of examples/paper-vehicle.toml."""
     if not math.isfinite(float(plant.F_max)):
         raise QuadguardError(
             "--plant rotorpy needs rotor limits: set [plant] F_max (each rotor gets F_max / 4) "
@@ -145,7 +145,7 @@ def default_rotors(plant) -> Rotors:
         k_tau=DEFAULT_K_TAU,
         time_constant=DEFAULT_TIME_CONSTANT,
         T_max=float(plant.F_max) / 4.0,
-        mixer="priority",
+        mixer="uniform",
     )
 
 

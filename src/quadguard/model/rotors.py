@@ -23,8 +23,9 @@ of this.
   do not make up: a torque transient becomes a loss of collective thrust (a 16-N m demand
   on the paper's vehicle takes it from 48 N to 15-25 N, docs/deviations.md, section 8).
 * ``"priority"``: thrust first, then roll and pitch, then yaw (flight stacks' mixers
-  order their desaturation so too; PX4's, for one, gives up yaw before roll and pitch,
-  though it may also move the collective thrust, which this one never does). With ``T_F = A^-1 (clip(F, 0, 4 T_max), 0, 0, 0)``, ``T_rp = A^-1 (0, tau_x, tau_y, 0)``
+  desaturate in a similar order; PX4's, for one, gives up yaw before roll and pitch,
+  though it may also move the collective thrust, which this one never does). With
+  ``T_F = A^-1 (clip(F, 0, 4 T_max), 0, 0, 0)``, ``T_rp = A^-1 (0, tau_x, tau_y, 0)``
   and ``T_y = A^-1 (0, 0, 0, tau_z)``::
 
       T_cmd = T_F + alpha T_rp + beta T_y,
@@ -33,6 +34,13 @@ of this.
   rotor in ``[0, T_max]``, then ``beta`` the largest with that ``alpha``. An achievable
   demand is delivered as it is (``alpha = beta = 1``); one that is not keeps its
   collective thrust and the direction of its roll-pitch torque, and gives up yaw first.
+* ``"uniform"``: the thrust kept as in ``"priority"``, and the whole torque scaled by
+  the largest ``alpha`` in [0, 1] that keeps every rotor in range,
+  ``T_cmd = T_F + alpha (T_rp + T_y)``, so the delivered torque is ``alpha tau``: the
+  demand's direction in all three axes (Betaflight's mixer, for one, scales its
+  roll-pitch-yaw mix as a whole). No axis is starved for another, and the attitude
+  loop's decrease term ``-(Psi z_omega)^T tau`` keeps its sign and its proportions
+  (docs/deviations.md, section 7).
 """
 
 from __future__ import annotations
@@ -50,8 +58,8 @@ Vec3 = Float[Array, "3"]
 Vec4 = Float[Array, "4"]
 
 Layout = Literal["x", "+"]
-Mixer = Literal["clip", "priority"]
-MIXERS: tuple[str, ...] = ("clip", "priority")
+Mixer = Literal["clip", "priority", "uniform"]
+MIXERS: tuple[str, ...] = ("clip", "priority", "uniform")
 
 
 class Rotors(eqx.Module):
@@ -62,7 +70,7 @@ class Rotors(eqx.Module):
         coefficients), m.
     time_constant: the motor lag tau_m, s (> 0).
     T_max: the largest thrust of one rotor, N.
-    mixer: ``"clip"`` or ``"priority"`` (module docstring).
+    mixer: ``"clip"``, ``"priority"`` or ``"uniform"`` (module docstring).
     """
 
     layout: Layout = eqx.field(static=True)
@@ -108,8 +116,18 @@ class Rotors(eqx.Module):
             axis=1,
         )
         T_F, T_rp, T_y = jnp.linalg.solve(self.allocation(), wrenches).T
+        if self.mixer == "uniform":
+            alpha = self._largest_scale(T_F, T_rp + T_y)
+            return jnp.clip(T_F + alpha * (T_rp + T_y), 0.0, self.T_max)
         alpha, beta = self._priority_scales(T_F, T_rp, T_y)
         return jnp.clip(T_F + alpha * T_rp + beta * T_y, 0.0, self.T_max)
+
+    def _largest_scale(self, base: Vec4, d: Vec4) -> Scalar:
+        """The largest ``a`` in [0, 1] with every rotor of ``base + a d`` in [0, T_max]
+        (``base`` in range)."""
+        room = jnp.where(d > 0, self.T_max - base, -base)  # signed room along d
+        ratio = jnp.where(d == 0, jnp.inf, room / jnp.where(d == 0, 1.0, d))
+        return jnp.clip(jnp.min(ratio), 0.0, 1.0)
 
     def _priority_scales(self, T_F: Vec4, T_rp: Vec4, T_y: Vec4) -> tuple[Scalar, Scalar]:
         """``(alpha, beta)``, lexicographically largest in [0, 1]^2 with every rotor of

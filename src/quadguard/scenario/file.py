@@ -190,7 +190,7 @@ class RotorsTable(_Table):
     k_tau: Positive
     time_constant: Positive
     T_max: Positive
-    mixer: Literal["clip", "priority"] = "clip"
+    mixer: Literal["clip", "priority", "uniform"] = "clip"
 
 
 class PlantTable(_Table):
@@ -1025,7 +1025,7 @@ def _rotor_lines(pl) -> list[str]:
         f"k_tau = {f(r.k_tau, 'plant.rotors.k_tau')}  # yaw moment per N of thrust, m",
         f"time_constant = {f(r.time_constant, 'plant.rotors.time_constant')}  # motor lag, s",
         f"T_max = {f(r.T_max, 'plant.rotors.T_max')}  # thrust of one rotor, N",
-        f"mixer = {_toml_str(r.mixer)}  # (F, tau) to rotor commands: clip, or priority (thrust, roll-pitch, yaw)",
+        f"mixer = {_toml_str(r.mixer)}  # (F, tau) to rotor commands: clip; priority (thrust, roll-pitch, yaw); uniform (thrust, then the torque as a whole)",
     ]
 
 
