@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 OUT    ?= results/paper
 
-.PHONY: run test test-studies test-durations bench compare clean venv
+.PHONY: run test test-studies bench compare clean venv
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=python3 ...'"; exit 2; }
@@ -30,21 +30,15 @@ compare: $(VENV)/.installed-test
 	$(BIN)/quadguard compare --scenario paper --out results/compare
 
 # the suite runs in WORKERS processes (pytest-xdist), each test module whole on one of
-# them, the longest modules first (tests/durations.json, tests/conftest.py); the 2-core
-# machine it is sized for takes about 2x less than with one
+# them; the 2-core machine it is sized for takes about 2x less than with one
 WORKERS ?= 2
-XDIST   := -n $(WORKERS) --dist loadfile --no-loadscope-reorder
 
 test: $(VENV)/.installed-test
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q $(XDIST)
-
-# measure each module's seconds again, for the order above
-test-durations: $(VENV)/.installed-test
-	MPLBACKEND=Agg QUADGUARD_WRITE_DURATIONS=tests/durations.json $(BIN)/python -m pytest -q $(XDIST)
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 # the long closed-loop studies (marked `study`) that the default suite leaves out
 test-studies: $(VENV)/.installed-test
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q $(XDIST) -m study
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile -m study
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench.py --out bench.json
