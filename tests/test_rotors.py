@@ -110,8 +110,8 @@ def test_priority_mixer_keeps_the_thrust_then_scales_roll_pitch_then_yaw(layout)
     is the demand's, clipped to [0, 4 T_max]; the roll-pitch moment is alpha times the
     demand's with alpha in [0, 1], and the yaw moment beta times with beta in [0, 1];
     alpha is the largest the rotors allow with some yaw in [0, 1] (a 1% larger one
-    breaks a limit with every yaw scale), and beta the largest given that alpha. The clip mixer, on the same demands, loses
-    collective thrust."""
+    breaks a limit with every yaw scale), and beta the largest given that alpha. The
+    clip mixer, on the same demands, loses collective thrust."""
     r, clip = rotors(layout, mixer="priority"), rotors(layout)
     T_max = float(r.T_max)
     n, lost = 0, []

@@ -20,9 +20,9 @@ without one, the X layout of docs/deviations.md: arm 0.25 m, yaw-moment ratio 0.
 a rotor limit of F_max / 4, a 30-ms lag and the uniform mixer). The rotors are listed
 in quadguard's order and turn the same ways, so RotorPy's allocation is quadguard's (a
 test checks it to 1e-12); with a desaturating mixer, :mod:`quadguard.cosimulate`
-desaturates the command before RotorPy allocates it. The thrust coefficient is ``k_eta = 3e-5 N/(rad/s)^2``, so the rotor limit sets
-the largest rotor speed ``sqrt(T_max / k_eta)`` (809 rad/s for the paper's 19.6-N
-rotors). RotorPy's motor lag acts on rotor *speed*; for small steps it is quadguard's
+desaturates the command before RotorPy allocates it. The thrust coefficient is
+``k_eta = 3e-5 N/(rad/s)^2``, so the rotor limit sets the largest rotor speed
+``sqrt(T_max / k_eta)`` (809 rad/s for the paper's 19.6-N rotors). RotorPy's motor lag acts on rotor *speed*; for small steps it is quadguard's
 lag on thrust (``T = k_eta w^2``, ``T' = 2 k_eta w w'``).
 
 The aerodynamic coefficients are RotorPy's AscTec Hummingbird (0.5 kg, arm 0.17 m)

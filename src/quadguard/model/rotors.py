@@ -45,7 +45,7 @@ of this.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -59,7 +59,7 @@ Vec4 = Float[Array, "4"]
 
 Layout = Literal["x", "+"]
 Mixer = Literal["clip", "priority", "uniform"]
-MIXERS: tuple[str, ...] = ("clip", "priority", "uniform")
+MIXERS: tuple[str, ...] = get_args(Mixer)
 
 
 class Rotors(eqx.Module):
@@ -155,9 +155,8 @@ class Rotors(eqx.Module):
         room = P[None, :] - p[:, None]
         pairs = jnp.where(slope > 0, room / jnp.where(slope > 0, slope, 1.0), big)
         # rotors without yaw bound alpha alone: r_i alpha in [lo_i, hi_i]
-        r = jnp.where(has_y, 0.0, T_rp)
-        alone = jnp.where(r > 0, hi / jnp.where(r > 0, r, 1.0), jnp.where(r < 0, lo / jnp.where(r < 0, r, 1.0), big))
-        alpha = jnp.clip(jnp.minimum(jnp.min(pairs), jnp.min(alone)), 0.0, 1.0)
+        alone = self._largest_scale(T_F, jnp.where(has_y, 0.0, T_rp))
+        alpha = jnp.minimum(jnp.clip(jnp.min(pairs), 0.0, 1.0), alone)
         beta = jnp.clip(jnp.min(P + qa * alpha), 0.0, 1.0)
         return alpha, beta
 
@@ -176,7 +175,7 @@ class Rotors(eqx.Module):
         return (T_cmd - T) / self.time_constant
 
     def __check_init__(self):
-        if self.layout not in ("x", "+"):
+        if self.layout not in get_args(Layout):
             raise ValueError(f"Rotors.layout must be 'x' or '+'; got {self.layout!r}")
         if self.mixer not in MIXERS:
             raise ValueError(f"Rotors.mixer must be one of {MIXERS}; got {self.mixer!r}")

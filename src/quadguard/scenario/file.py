@@ -51,7 +51,7 @@ from pydantic_core import PydanticCustomError
 
 from quadguard.model.attacker import PaperAttackerLaw, PursuitAttackerLaw
 from quadguard.model.disturbances import CosineDisturbance, ZeroDisturbance
-from quadguard.model.rotors import Rotors
+from quadguard.model.rotors import Layout, Mixer, Rotors
 from quadguard.errors import InfeasibleScenarioError, ScenarioError
 from quadguard.scenario import builtin
 from quadguard.scenario.expr import (
@@ -185,12 +185,12 @@ class RotorsTable(_Table):
     """``[plant.rotors]``: four rotors with allocation, motor lag and per-rotor limits
     (replaces ``F_max`` and ``tau_max``)."""
 
-    layout: Literal["x", "+"] = "x"
+    layout: Layout = "x"
     arm: Positive
     k_tau: Positive
     time_constant: Positive
     T_max: Positive
-    mixer: Literal["clip", "priority", "uniform"] = "clip"
+    mixer: Mixer = "clip"
 
 
 class PlantTable(_Table):
