@@ -30,15 +30,16 @@ compare: $(VENV)/.installed-test
 	$(BIN)/quadguard compare --scenario paper --out results/compare
 
 # the suite runs in WORKERS processes (pytest-xdist), each test module whole on one of
-# them; the 2-core machine it is sized for takes about 2x less than with one
+# them (an xdist group per module, tests/conftest.py); the 2-core machine it is sized
+# for takes about 2x less than with one
 WORKERS ?= 2
 
 test: $(VENV)/.installed-test
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup
 
 # the long closed-loop studies (marked `study`) that the default suite leaves out
 test-studies: $(VENV)/.installed-test
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile -m study
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup -m study
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench.py --out bench.json

@@ -47,3 +47,27 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+# Modules that share a session-scoped run (below) are one xdist group, so that one worker
+# runs them and compiles the run once; every other module is a group of its own, so that
+# `--dist loadgroup` (the Makefile's) places each module whole on one worker, as
+# `--dist loadfile` would. The hook runs before xdist's own, which reads the mark.
+SHARED_RUNS = {"tests/test_plots.py": "paper-short-run", "tests/test_animation.py": "paper-short-run"}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(SHARED_RUNS.get(module, module)))
+
+
+@pytest.fixture(scope="session")
+def paper_short_run():
+    """The paper scenario's first 2 s under the default controller, for the tests of what
+    is drawn and written from a run (figures, animation), which need a real run but not
+    a long one. Its arrays outlive the module-end release of compiled programs above."""
+    import quadguard as qg
+
+    return qg.simulate(qg.scenarios.paper(duration=2.0), qg.CompositeBarrier())

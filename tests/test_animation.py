@@ -7,15 +7,14 @@ import sys
 import numpy as np
 import pytest
 
-import quadguard as qg
 from quadguard import io
 from quadguard.errors import QuadguardError
 from quadguard.plots.animation import animate, animate_run_dir
 
 
 @pytest.fixture(scope="module")
-def short_run():
-    return qg.simulate(qg.scenarios.paper(duration=2.0), qg.CompositeBarrier())
+def short_run(paper_short_run):
+    return paper_short_run
 
 
 def test_mp4_has_one_frame_per_step_of_the_requested_rate(short_run, tmp_path):

@@ -194,8 +194,9 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
 # opt-in variants that are each a compilation of 30-50 s, run with `make test-studies`:
-# D9 and D10, and `unfiltered`, whose arithmetic without a [sensing] table is the default's
-IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered")
+# D9 and D10, and `unfiltered` and `raw-attacker`, whose arithmetic without a [sensing]
+# table is the default's
+IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered", "raw-attacker")
 IDENTITY_CASES = [
     pytest.param(v, seed, 1, marks=pytest.mark.study) if v in IDENTITY_STUDIES else (v, seed, 1)
     for v in VARIANTS

@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from quadguard import CompositeBarrier, QuadguardError, scenarios
+from quadguard import QuadguardError
 
 from quadguard.plots import figures as plots
-from quadguard.simulate import Violation, simulate
+from quadguard.simulate import Violation
 
 
 @pytest.fixture(scope="module")
-def result():
-    return simulate(scenarios.paper(duration=1.0), CompositeBarrier())
+def result(paper_short_run):
+    return paper_short_run
 
 
 def _truncate(result, n: int, status: str = "constraint_violated", constraint: str | None = "upper"):

@@ -232,11 +232,11 @@ def test_the_position_filter_wins_back_rotorpy_seed_3_at_the_lower_wall():
     tube row's ceiling). The default,
     with D15's filter holding the estimate's noise to 1.5 mm, completes it with every
     constraint kept, the lower margin the least (14.8 mm) (docs/deviations.md, D15). Both
-    with the clip mixer, as measured."""
+    with the clip mixer and without D16, as measured."""
     sc = _full_case(seed=3, mixer="clip")
     stopped = simulate_rotorpy(sc, CompositeBarrier.variants()["unfiltered"], check=False)
     assert not stopped.ok and stopped.signals["margin_safety"].min() > 0
-    held = simulate_rotorpy(sc, CompositeBarrier(), check=False)
+    held = simulate_rotorpy(sc, CompositeBarrier.variants()["raw-attacker"], check=False)  # as measured, before D16
     assert held.ok, held.message
     for k in ("safety", "upper", "lower"):  # measured: the lower margin is the least, 0.0148 m
         assert held.signals[f"margin_{k}"].min() > 0.0, k
@@ -245,13 +245,14 @@ def test_the_position_filter_wins_back_rotorpy_seed_3_at_the_lower_wall():
 @pytest.mark.slow
 @pytest.mark.study
 def test_the_uniform_mixer_wins_back_the_rotorpy_seeds_that_the_clip_mixer_loses():
-    """Issue 10's full case on RotorPy with the default controller, seeds 5, 8 and 11:
+    """Issue 10's full case on RotorPy, seeds 5, 8 and 11:
     with RotorPy's own allocation (the clip mixer) each stops near the encounter
     (8.66-8.77 s, safety kept), where a torque beyond the rotors' reach pins them and the
     delivered thrust falls below m g. With the file's uniform mixer (the thrust kept, the
     torque scaled as a whole) each completes with every constraint kept and the
-    delivered thrust at most 1.5 m g (docs/deviations.md, sections 7 and 8)."""
-    ctrl = CompositeBarrier()
+    delivered thrust at most 1.5 m g (docs/deviations.md, sections 7 and 8). Without D16,
+    as measured (with it, seed 11 stops at 9.07 s: D16's study below)."""
+    ctrl = CompositeBarrier.variants()["raw-attacker"]
     stopped = simulate_rotorpy(_full_case(seed=5, mixer="clip"), ctrl, check=False)
     assert not stopped.ok and stopped.signals["margin_safety"].min() > 0
     assert 8.0 < stopped.t[-1] < 9.5
@@ -262,3 +263,23 @@ def test_the_uniform_mixer_wins_back_the_rotorpy_seeds_that_the_clip_mixer_loses
         for k in ("safety", "upper", "lower"):
             assert S[f"margin_{k}"].min() > 0.0, (seed, k)
         assert S["F_delivered"].max() < 1.5 * 4.0 * 9.81, seed
+
+
+@pytest.mark.slow
+@pytest.mark.study
+def test_the_attacker_filter_wins_back_rotorpy_seed_32_at_the_encounter():
+    """Issue 10's full case on RotorPy, seed 32. Without D16 (``raw-attacker``) the thrust
+    turns over at 8.75 s, safety kept: 5 cm of attacker noise reaches d_e through the
+    path's dependence on d_a (|dp_d/dd_a| = 0.24 at the encounter), the lower margin
+    falls to 1.8 cm and rho_J_hat winds up from 0.54 to 16.6. The default, its law on
+    D16's filtered attacker position, completes with every constraint kept and rho_J_hat
+    never above its start (docs/deviations.md, D16)."""
+    sc = _full_case(seed=32)
+    stopped = simulate_rotorpy(sc, CompositeBarrier.variants()["raw-attacker"], check=False)
+    assert stopped.status == "thrust_reversed" and 8.5 < stopped.t[-1] < 9.0
+    assert stopped.signals["margin_safety"].min() > 0
+    held = simulate_rotorpy(sc, CompositeBarrier(), check=False)
+    assert held.ok, held.message
+    for k in ("safety", "upper", "lower"):  # measured: 0.828 / 0.249 / 0.0128 m
+        assert held.signals[f"margin_{k}"].min() > 0.005, k
+    assert held.signals["ctrl_rho_J_hat"].max() <= 1.0 + 1e-9

@@ -1,7 +1,7 @@
 """Sensing under sampled-data control: Gaussian noise with explicit keys and a delay
 of whole samples. Checks: the noise has its statistics (zero mean, the given standard
 deviation, white from sample to sample), a run is reproducible from its seed, zero
-noise is the noiseless run to the bit, the delay line returns the measurement of
+noise is the noiseless run (to rounding), the delay line returns the measurement of
 ``delay`` samples before, the saved signals are what the controller saw, and the
 scenario file refuses sensing without a rate on one line."""
 
@@ -18,7 +18,7 @@ import pytest
 import quadguard  # noqa: F401  (x64)
 from quadguard import cli, scenarios
 from quadguard.control import CompositeBarrier
-from quadguard.control.observer import AttackerObserver, PositionFilter
+from quadguard.control.observer import POSITION_NOISE_GAIN, AttackerObserver, AttackerPositionFilter, PositionFilter
 from quadguard.errors import ScenarioError
 from quadguard.model.rigid_body import PlantState
 from quadguard.model.sensing import DelayLine, Sensing
@@ -68,16 +68,31 @@ def test_delay_line_returns_the_measurement_of_d_samples_before():
     assert float(line.push_and_read(jnp.array(5), st(5.0), jnp.zeros(3))[1].p[0]) == 5.0
 
 
+@pytest.fixture(scope="module")
+def run():
+    """One jitted closed loop for the module's runs, so that runs of one structure (a
+    controller, a [sensing] table of any values and seed) share one compilation."""
+    return eqx.filter_jit(solve)
+
+
+#: the horizon of the module's closed-loop runs (one horizon, so that they share programs)
+HORIZON = 0.5
+
+
 @pytest.mark.slow
-def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run():
-    sc = scenarios.paper(duration=1.0)
+def test_zero_noise_is_the_noiseless_run_and_a_seed_reproduces_a_run(run):
+    sc = scenarios.paper(duration=HORIZON)
     ctrl = CompositeBarrier()
-    plain = simulate(dataclasses.replace(sc, control=ControlSettings(rate_hz=200.0)), ctrl)
-    zero = simulate(noisy(sc), ctrl)
-    np.testing.assert_array_equal(plain.signals["p"], zero.signals["p"])
-    np.testing.assert_array_equal(plain.signals["F"], zero.signals["F"])
+    plain = run(dataclasses.replace(sc, control=ControlSettings(rate_hz=200.0)), ctrl)
+    zero = run(noisy(sc), ctrl)
+    # the same flight and controller state, but for the filters' own estimates (D15, D16),
+    # to rounding: D16's filter runs beside the law, and XLA fuses the program otherwise
+    # (before D16 this held to the bit; it does for every run without a [sensing] table)
+    same = dataclasses.replace(zero.ys.controller, p_hat=None, p_a_filter=None)
+    for a, b in zip(jax.tree_util.tree_leaves((plain.ys.plant, plain.ys.controller)),
+                    jax.tree_util.tree_leaves((zero.ys.plant, same)), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-13, atol=1e-15)
     # the seed is an array leaf: one compiled loop serves every seed
-    run = eqx.filter_jit(solve)
     raws = [run(noisy(sc, **ISSUE10_NOISE, seed=s), ctrl) for s in (1, 1, 2)]
     np.testing.assert_array_equal(np.asarray(raws[0].ys.plant.p), np.asarray(raws[1].ys.plant.p))
     assert not np.allclose(np.asarray(raws[0].ys.plant.p), np.asarray(raws[2].ys.plant.p))
@@ -140,25 +155,81 @@ def test_the_position_filter_holds_its_estimate_to_the_budget_and_passes_a_clean
         PositionFilter(reserve_share=0.0)
 
 
-def test_the_position_filter_leaves_a_run_without_position_noise_to_the_bit():
+def test_the_attacker_filter_has_the_noise_and_lag_its_bandwidth_law_is_sized_by():
+    """D16: the attacker-position filter is the third-order observer at
+    omega = (6 J^2 / (c r))^(1/7), which minimises c r omega + (J / omega^3)^2: c = 33/16 is
+    the noise gain of (3 s^2 + 3 s + 1) / (s + 1)^3, and stepped by Euler at the sample
+    period, as the sampled loop steps it, its estimate has the noise sqrt(c r omega) per
+    axis and the lag J / omega^3 behind an attacker of constant jerk J."""
+    from scipy.integrate import quad
+
+    H2 = lambda x: abs((3 * (1j * x) ** 2 + 3j * x + 1) / (1j * x + 1) ** 3) ** 2  # noqa: E731
+    assert quad(H2, -np.inf, np.inf, limit=200)[0] / (2 * np.pi) == pytest.approx(POSITION_NOISE_GAIN, rel=1e-9)
+    f = AttackerPositionFilter()
+    sigma, T, J = 0.05, 0.005, f.jerk
+    r = sigma**2 * T
+    w = float(f.bandwidth_for(r))
+    assert w == pytest.approx((6 * J**2 / (POSITION_NOISE_GAIN * r)) ** (1 / 7), rel=1e-12)
+    assert w == pytest.approx(5.84, abs=0.01)  # issue 10's 5 cm at 200 Hz
+    assert float(f.bandwidth_for(0.0)) == f.bandwidth and float(f.bandwidth_for(1e-30)) == f.bandwidth
+    cost = lambda w_: POSITION_NOISE_GAIN * r * w_ + (J / w_**3) ** 2  # noqa: E731
+    assert cost(w) < min(cost(0.9 * w), cost(1.1 * w))  # the least squared error
+    n = 200_000
+    t = np.arange(n) * T
+    p_a = np.stack([J * t**3 / 6, 1.5 * t, 0 * t], axis=1)  # constant jerk in x, constant speed in y
+    z = p_a + sigma * np.random.default_rng(11).normal(size=p_a.shape)
+
+    def step(state, zk):
+        return jax.tree_util.tree_map(lambda x, dx: x + T * dx, state, f(zk, state, w)), state.p_a_hat
+
+    _, est = jax.lax.scan(step, f.init(jnp.asarray(p_a[0])), jnp.asarray(z))
+    err = np.asarray(est)[20_000:] - p_a[20_000:]
+    np.testing.assert_allclose(err.std(axis=0), np.sqrt(POSITION_NOISE_GAIN * r * w), rtol=0.05)
+    assert np.mean(-err[:, 0]) == pytest.approx(J / w**3, rel=0.1)  # the lag behind the jerk
+    assert abs(np.mean(err[:, 1])) < 0.1 * J / w**3  # none behind a constant velocity
+    with pytest.raises(ValueError, match="jerk"):
+        AttackerPositionFilter(jerk=0.0)
+
+
+def test_the_position_filter_leaves_a_run_without_position_noise_to_the_bit(run):
     """D15 exists only with a [sensing] table, and with no declared position noise it
     passes the measurement through: the sampled run with sensing (attacker noise only)
     is the same with the filter as without, to the bit; with 1 cm of position noise the
     law runs on the estimate, and the scenario hands the controller sigma_p and T_s."""
-    sc = scenarios.paper(duration=0.5)
-    filt = CompositeBarrier()  # the default has D15
-    plain = CompositeBarrier.variants()["unfiltered"]
-    assert filt.position_filter == PositionFilter() and plain == dataclasses.replace(filt, position_filter=None)
-    run = eqx.filter_jit(solve)
+    sc = scenarios.paper(duration=HORIZON)
+    filt = CompositeBarrier()  # the default has D15 (and D16)
+    assert CompositeBarrier.variants()["unfiltered"] == dataclasses.replace(filt, position_filter=None, attacker_filter=None)
+    d16 = dataclasses.replace(filt, position_filter=None)  # D16 alone, so that D15 is compared on its own
+    assert filt.position_filter == PositionFilter()
     quiet = noisy(sc, sigma_p_a=0.05, seed=3)
-    a, b = run(quiet, plain), run(quiet, filt)
+    a, b = run(quiet, d16), run(quiet, filt)
     assert b.ys.controller.p_hat is not None and a.ys.controller.p_hat is None
     np.testing.assert_array_equal(np.asarray(a.ys.plant.p), np.asarray(b.ys.plant.p))
     loud = noisy(sc, sigma_p=0.01, seed=3)
     assert float(loud.knowledge.position_noise) == 0.01 and float(loud.knowledge.sample_period) == 0.005
-    c, d = run(loud, plain), run(loud, filt)
+    c, d = run(loud, d16), run(loud, filt)
     assert not np.array_equal(np.asarray(c.ys.plant.p), np.asarray(d.ys.plant.p))
-    assert filt.init(scenarios.paper(duration=0.5)).p_hat is None  # continuous: no filter
+    assert filt.init(scenarios.paper(duration=HORIZON)).p_hat is None  # continuous: no filter
+
+
+def test_the_law_runs_on_the_filtered_attacker_position_where_attacker_noise_is_declared():
+    """D16 at one sample: with attacker noise declared, the law's thrust vector depends
+    on the filter's estimate phat_a, the measurement reaching only the filters; with none,
+    it is the measurement's and the estimate does not enter."""
+    from quadguard.simulate import initial_state
+
+    ctrl = CompositeBarrier()  # the default has D16
+    assert ctrl.attacker_filter == AttackerPositionFilter()
+    assert CompositeBarrier.variants()["raw-attacker"] == dataclasses.replace(ctrl, attacker_filter=None)
+    assert ctrl.init(scenarios.paper(duration=HORIZON)).p_a_filter is None  # continuous: no filter
+    loud, quiet = noisy(scenarios.paper(duration=HORIZON), sigma_p_a=0.05), noisy(scenarios.paper(duration=HORIZON))
+    y = initial_state(loud, ctrl)
+    shifted = eqx.tree_at(lambda st: st.p_a_filter.p_a_hat, y.controller, y.controller.p_a_filter.p_a_hat + 0.3)
+    law = eqx.filter_jit(lambda sc, state: ctrl(jnp.array(0.0), y.plant, y.p_a, state, sc.knowledge).u)
+    u, u_shifted = law(loud, y.controller), law(loud, shifted)
+    assert np.abs(np.asarray(u - u_shifted)).max() > 1e-3
+    np.testing.assert_array_equal(np.asarray(law(quiet, y.controller)), np.asarray(law(quiet, shifted)))
+    assert float(loud.knowledge.attacker_noise_density) == pytest.approx(0.05**2 * 0.005, rel=1e-12)
 
 
 @pytest.mark.slow

@@ -88,7 +88,7 @@ from quadguard.control.base import (
 from quadguard.control.disturbance import DisturbanceObserver
 from quadguard.control.governor import GovernorState, PathSpeedGovernor
 from quadguard.control.lookahead import LookAhead
-from quadguard.control.observer import AttackerObserver, ObserverState, PositionFilter
+from quadguard.control.observer import AttackerObserver, AttackerPositionFilter, ObserverState, PositionFilter
 from quadguard.control.qp import project_rows
 from quadguard.errors import InfeasibleScenarioError
 from quadguard.model.rigid_body import E_Z, PlantState
@@ -112,6 +112,7 @@ class CompositeBarrierState(eqx.Module):
     v_a_pred: Float[Array, "N 3"] | None = None  # D9: the attacker velocity the prediction flies on
     governor: GovernorState | None = None  # D10: the path-speed governor (its factor g on v_d); None without it
     p_hat: Vec3 | None = None  # D15: the position filter's prior for this sample; None without it
+    p_a_filter: ObserverState | None = None  # D16: the attacker-position filter; None without it
 
 
 def _row_barriers(terms: Float[Array, " 1+N"]) -> Float[Array, "2"]:
@@ -193,6 +194,12 @@ class CompositeBarrier(AbstractController):
             with its gain from the declared position noise; it exists only where the
             scenario has a ``[sensing]`` table (sampled-data control), and with no
             declared position noise it passes the measurement through bit for bit.
+        attacker_filter: D16, the attackers' measured positions through a filter of
+            their own
+            (:class:`~quadguard.control.observer.AttackerPositionFilter`), on whose estimate
+            the law runs where attacker noise is declared (the measurement itself where it
+            is not); D6's observer keeps the measurement. Like D15 it exists only with a
+            ``[sensing]`` table. ``--variant raw-attacker`` is the default without it.
         attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
 
@@ -214,6 +221,7 @@ class CompositeBarrier(AbstractController):
     lookahead: LookAhead | None = None
     governor: PathSpeedGovernor | None = None
     position_filter: PositionFilter | None = PositionFilter()
+    attacker_filter: AttackerPositionFilter | None = AttackerPositionFilter()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
@@ -255,6 +263,7 @@ class CompositeBarrier(AbstractController):
             disturbance=None,
             lookahead=None,
             position_filter=None,
+            attacker_filter=None,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
@@ -268,23 +277,24 @@ class CompositeBarrier(AbstractController):
             disturbance=None,
             lookahead=None,
             position_filter=None,
+            attacker_filter=None,
             attitude=AttitudeLoop(),
         )
 
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, position_filter=None)
+        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, position_filter=None, attacker_filter=None)
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
-        """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11, D15)."""
-        return cls(disturbance=None, attacker_authority=0.0, position_filter=None)
+        """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11, D15, D16)."""
+        return cls(disturbance=None, attacker_authority=0.0, position_filter=None, attacker_filter=None)
 
     @classmethod
     def disturbance_observed(cls) -> CompositeBarrier:
-        """quadguard 0.4's default: D1-D8, D7's tracking preference without D11 (nor D15)."""
-        return cls(attacker_authority=0.0, position_filter=None)
+        """quadguard 0.4's default: D1-D8, D7's tracking preference without D11 (nor D15, D16)."""
+        return cls(attacker_authority=0.0, position_filter=None, attacker_filter=None)
 
     @classmethod
     def with_lookahead(cls) -> CompositeBarrier:
@@ -300,11 +310,12 @@ class CompositeBarrier(AbstractController):
             "governed": cls(governor=PathSpeedGovernor()),
             "tube-cbf": cls(tube_bound="cbf"),
             "eta-rate": cls(preference="eta"),
-            "unfiltered": cls(position_filter=None),
+            "raw-attacker": cls(attacker_filter=None),
+            "unfiltered": cls(position_filter=None, attacker_filter=None),
             "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
-            "observer": cls(step1="composite", disturbance=None, lookahead=None, position_filter=None),
+            "observer": cls(step1="composite", disturbance=None, lookahead=None, position_filter=None, attacker_filter=None),
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }
@@ -558,6 +569,7 @@ class CompositeBarrier(AbstractController):
             v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
             governor=None if self.governor is None else self.governor.init(n_att),
             p_hat=None if self.position_filter is None or scenario.sensing is None else ic.p0,
+            p_a_filter=None if self.attacker_filter is None or scenario.sensing is None else self.attacker_filter.init(scenario.p_a0),
         )
         return start_command_filter(self, scenario, state)
 
@@ -579,6 +591,13 @@ class CompositeBarrier(AbstractController):
             plant = eqx.tree_at(lambda pl: pl.p, plant, p_est)
         else:
             p_hat_dot = None
+        p_a_measured = p_a
+        if state.p_a_filter is not None:  # D16: the law runs on the filtered attacker position
+            r_a = knowledge.attacker_noise_density
+            p_a_filter_dot = self.attacker_filter(p_a, state.p_a_filter, self.attacker_filter.bandwidth_for(r_a))
+            p_a = jnp.where(r_a > 0, state.p_a_filter.p_a_hat, p_a)  # the measurement itself without noise
+        else:
+            p_a_filter_dot = None
         p, v = plant.p, plant.v
         s, sdot, W_hat, delta_hat = state.s, state.sdot, state.W_hat, state.delta_hat
         k_p = self.k_p(knowledge)
@@ -630,7 +649,7 @@ class CompositeBarrier(AbstractController):
         c = k_p * sf.G_1 - Ha_T_zv + zs_sig_pa
         if observing:  # the network is not used: its weights stay where they are
             W_dot = jnp.zeros_like(W_hat)
-            obs_dot = self.observer(p_a, state.observer, self.observer.bandwidth_for(knowledge.attacker_noise_density))
+            obs_dot = self.observer(p_a_measured, state.observer, self.observer.bandwidth_for(knowledge.attacker_noise_density))
         else:
             W_dot = jnp.stack(
                 [-gains.n_wa * jnp.outer(design.rbf.basis(E_a[i]), c[i]) - gains.sigma_wa * W_hat[i] for i in range(n_att)]
@@ -701,6 +720,7 @@ class CompositeBarrier(AbstractController):
             v_a_pred=vp_dot,
             governor=gov_dot,
             p_hat=p_hat_dot,
+            p_a_filter=p_a_filter_dot,
         )
         signals = {
             "eta_e": sf.eta_e,

@@ -74,13 +74,67 @@ class AttackerObserver(eqx.Module):
     def __call__(self, p_a: Vec3, state: ObserverState, bandwidth=None) -> ObserverState:
         """The time derivative of the observer state, given the measured ``p_a`` (at
         ``bandwidth`` if given, else at the static one)."""
-        w = self.bandwidth if bandwidth is None else bandwidth
-        e = p_a - state.p_a_hat
-        return ObserverState(
-            p_a_hat=state.v_a_hat + 3.0 * w * e,
-            v_a_hat=state.a_a_hat + 3.0 * w**2 * e,
-            a_a_hat=w**3 * e,
-        )
+        return _triple_pole(p_a, state, self.bandwidth if bandwidth is None else bandwidth)
+
+
+def _triple_pole(p_a, state: ObserverState, w) -> ObserverState:
+    """The module docstring's observer at bandwidth ``w``: the state's time derivative."""
+    e = p_a - state.p_a_hat
+    return ObserverState(
+        p_a_hat=state.v_a_hat + 3.0 * w * e,
+        v_a_hat=state.a_a_hat + 3.0 * w**2 * e,
+        a_a_hat=w**3 * e,
+    )
+
+
+#: ``c`` of :class:`AttackerPositionFilter`: the noise gain of the position estimate,
+#: ``(1/2 pi) int |H(j x)|^2 dx`` for ``H(s) = (3 s^2 + 3 s + 1) / (s + 1)^3``
+POSITION_NOISE_GAIN = 33.0 / 16.0
+
+
+class AttackerPositionFilter(eqx.Module):
+    """The attacker's measured position, filtered for the law's barriers (D16).
+
+    The same third-order observer as :class:`AttackerObserver`, a second one, whose
+    position estimate ``phat_a`` the law runs on in place of the measurement. The first
+    observer's bandwidth is set by the noise of its acceleration estimate, which the law
+    feeds forward (1 rad/s at issue 10's 5 cm and 200 Hz); its position estimate then
+    lags a manoeuvring attacker by metres. This one is set by the position estimate's
+    own error. For white noise of density ``r = sigma^2 T_s`` its variance per axis is
+    ``c r omega`` (``c = 33/16``, :data:`POSITION_NOISE_GAIN`), and an attacker jerk
+    ``J`` leaves a lag of ``J / omega^3``; their sum of squares is least at
+    ``omega = (6 J^2 / (c r))^(1/7)``, 5.8 rad/s for 5 cm at 200 Hz and J = 1 m/s^3
+    (1.2 cm of noise per axis, 5 mm of lag).
+
+    Attributes:
+        jerk: ``J``, m/s^3, the attacker's jerk the lag is sized for.
+        bandwidth: the most ``omega`` may be, rad/s.
+    """
+
+    jerk: float = eqx.field(static=True, default=1.0)
+    bandwidth: float = eqx.field(static=True, default=20.0)
+
+    def __check_init__(self):
+        if not self.jerk > 0:
+            raise ValueError(f"AttackerPositionFilter.jerk must be positive; got {self.jerk!r}")
+        if not self.bandwidth > 0:
+            raise ValueError(f"AttackerPositionFilter.bandwidth must be positive; got {self.bandwidth!r}")
+
+    def bandwidth_for(self, noise_density):
+        """``omega`` for a measurement of noise density ``r`` (m^2 s):
+        ``min(bandwidth, (6 J^2 / (c r))^(1/7))``, and ``bandwidth`` where r = 0."""
+        r = jnp.asarray(noise_density, dtype=jnp.float64)
+        noisy = r > 0
+        w = (6.0 * self.jerk**2 / (POSITION_NOISE_GAIN * jnp.where(noisy, r, 1.0))) ** (1.0 / 7.0)
+        return jnp.where(noisy, jnp.minimum(self.bandwidth, w), self.bandwidth)
+
+    def init(self, p_a0) -> ObserverState:
+        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)
+        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
+
+    def __call__(self, p_a, state: ObserverState, bandwidth) -> ObserverState:
+        """The time derivative of the filter's state, given the measured ``p_a``."""
+        return _triple_pole(p_a, state, bandwidth)
 
 
 class PositionFilter(eqx.Module):
