@@ -194,12 +194,12 @@ class CompositeBarrier(AbstractController):
             with its gain from the declared position noise; it exists only where the
             scenario has a ``[sensing]`` table (sampled-data control), and with no
             declared position noise it passes the measurement through bit for bit.
-        attacker_filter: D16, the attackers' measured positions through a filter of
-            their own
-            (:class:`~quadguard.control.observer.AttackerPositionFilter`), on whose estimate
-            the law runs where attacker noise is declared (the measurement itself where it
-            is not); D6's observer keeps the measurement. Like D15 it exists only with a
-            ``[sensing]`` table. ``--variant raw-attacker`` is the default without it.
+        attacker_filter: D16, the attackers' measured positions through an observer of
+            their own (:class:`~quadguard.control.observer.AttackerPositionFilter`), on
+            whose estimate the law runs where attacker noise is declared (on the
+            measurement itself where none is); D6's observer keeps the measurement. Like
+            D15 it exists only with a ``[sensing]`` table. ``--variant raw-attacker`` is
+            the default without it.
         attitude: the attitude loop (command filter D2, projection D3, integral D5).
     """
 
@@ -284,7 +284,14 @@ class CompositeBarrier(AbstractController):
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, lookahead=None, position_filter=None, attacker_filter=None)
+        return cls(
+            attacker_velocity="rbf",
+            step1="composite",
+            disturbance=None,
+            lookahead=None,
+            position_filter=None,
+            attacker_filter=None,
+        )
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
@@ -569,7 +576,9 @@ class CompositeBarrier(AbstractController):
             v_a_pred=self.lookahead.init(n_att) if self.predicts else None,
             governor=None if self.governor is None else self.governor.init(n_att),
             p_hat=None if self.position_filter is None or scenario.sensing is None else ic.p0,
-            p_a_filter=None if self.attacker_filter is None or scenario.sensing is None else self.attacker_filter.init(scenario.p_a0),
+            p_a_filter=(
+                None if self.attacker_filter is None or scenario.sensing is None else self.attacker_filter.init(scenario.p_a0)
+            ),
         )
         return start_command_filter(self, scenario, state)
 

@@ -11,6 +11,11 @@ error of ``jerk / omega_o^3`` in position and ``3 jerk / omega_o^2`` in velocity
 smooth attacker the velocity error is bounded, which is what the robust terms of the
 composite barrier need (docs/deviations.md, D6). Started at ``phat_a(0) = p_a(0)``,
 ``vhat_a(0) = ahat_a(0) = 0``.
+
+Two filters for the law's own inputs under sensor noise follow: the vehicle's position
+through a complementary filter with its measured velocity (:class:`PositionFilter`, D15)
+and the attackers' positions through a second observer of the form above, at the
+bandwidth that is best for the position estimate (:class:`AttackerPositionFilter`, D16).
 """
 
 from __future__ import annotations
