@@ -73,13 +73,19 @@ class AttackerObserver(eqx.Module):
         return jnp.where(noisy, jnp.minimum(self.bandwidth, w), self.bandwidth)
 
     def init(self, p_a0: Vec3) -> ObserverState:
-        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)  # (3,), or (N, 3): one observer per attacker
-        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
+        return _at_rest(p_a0)
 
     def __call__(self, p_a: Vec3, state: ObserverState, bandwidth=None) -> ObserverState:
         """The time derivative of the observer state, given the measured ``p_a`` (at
         ``bandwidth`` if given, else at the static one)."""
         return _triple_pole(p_a, state, self.bandwidth if bandwidth is None else bandwidth)
+
+
+def _at_rest(p_a0) -> ObserverState:
+    """The module docstring's start: ``phat_a(0) = p_a(0)``, ``vhat_a(0) = ahat_a(0) = 0``;
+    ``p_a0`` is (3,), or (N, 3) for one observer per attacker."""
+    p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)
+    return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
 
 
 def _triple_pole(p_a, state: ObserverState, w) -> ObserverState:
@@ -134,8 +140,7 @@ class AttackerPositionFilter(eqx.Module):
         return jnp.where(noisy, jnp.minimum(self.bandwidth, w), self.bandwidth)
 
     def init(self, p_a0) -> ObserverState:
-        p_a0 = jnp.asarray(p_a0, dtype=jnp.float64)
-        return ObserverState(p_a_hat=p_a0, v_a_hat=jnp.zeros_like(p_a0), a_a_hat=jnp.zeros_like(p_a0))
+        return _at_rest(p_a0)
 
     def __call__(self, p_a, state: ObserverState, bandwidth) -> ObserverState:
         """The time derivative of the filter's state, given the measured ``p_a``."""
