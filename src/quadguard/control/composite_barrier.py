@@ -61,6 +61,7 @@ Variants (docs/deviations.md argues each):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import ClassVar, Literal, NamedTuple
 
 import equinox as eqx
@@ -251,52 +252,34 @@ class CompositeBarrier(AbstractController):
     name: ClassVar[str] = "composite_barrier"
     terminates_on_violation: ClassVar[bool] = True
 
+    # Each earlier default is named by what sets it apart from the one after it, so that
+    # a later deviation is switched off in one place: D15 and D16 (both opt-out) in
+    # `disturbance_observed` and `weighted`, the two roots of the lineage below.
+
     @classmethod
     def printed(cls) -> CompositeBarrier:
         """The law as printed (read consistently): eqs (18), (24), (27), (29)-(31), (40)-(43), (60), (63)."""
-        return cls(
+        return dataclasses.replace(
+            cls.regularised(),
             regularisation=0.0,
             feedforward=False,
-            barrier_weight=1.0,
-            attacker_velocity="rbf",
-            step1="composite",
-            disturbance=None,
-            lookahead=None,
-            position_filter=None,
-            attacker_filter=None,
             attitude=AttitudeLoop(command_filter=None, rho_projection=False),
         )
 
     @classmethod
     def regularised(cls) -> CompositeBarrier:
         """quadguard 0.1's default: D1-D3 on the paper's weighting (k_p = 1), no integral action."""
-        return cls(
-            barrier_weight=1.0,
-            attacker_velocity="rbf",
-            step1="composite",
-            disturbance=None,
-            lookahead=None,
-            position_filter=None,
-            attacker_filter=None,
-            attitude=AttitudeLoop(),
-        )
+        return dataclasses.replace(cls.weighted(), barrier_weight=1.0, attitude=AttitudeLoop())
 
     @classmethod
     def weighted(cls) -> CompositeBarrier:
         """quadguard 0.2's default: D1-D5, Step 1 on the composite condition, the paper's RBF estimate."""
-        return cls(
-            attacker_velocity="rbf",
-            step1="composite",
-            disturbance=None,
-            lookahead=None,
-            position_filter=None,
-            attacker_filter=None,
-        )
+        return cls(attacker_velocity="rbf", step1="composite", disturbance=None, position_filter=None, attacker_filter=None)
 
     @classmethod
     def rows(cls) -> CompositeBarrier:
         """quadguard 0.3's default: D1-D7, without the disturbance observer D8 (nor D11, D15, D16)."""
-        return cls(disturbance=None, attacker_authority=0.0, position_filter=None, attacker_filter=None)
+        return dataclasses.replace(cls.disturbance_observed(), disturbance=None)
 
     @classmethod
     def disturbance_observed(cls) -> CompositeBarrier:
@@ -322,7 +305,7 @@ class CompositeBarrier(AbstractController):
             "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),
-            "observer": cls(step1="composite", disturbance=None, lookahead=None, position_filter=None, attacker_filter=None),
+            "observer": dataclasses.replace(cls.weighted(), attacker_velocity="observer"),  # D1-D6
             "regularised": cls.regularised(),
             "printed": cls.printed(),
         }

@@ -22,8 +22,9 @@ in quadguard's order and turn the same ways, so RotorPy's allocation is quadguar
 test checks it to 1e-12); with a desaturating mixer, :mod:`quadguard.cosimulate`
 desaturates the command before RotorPy allocates it. The thrust coefficient is
 ``k_eta = 3e-5 N/(rad/s)^2``, so the rotor limit sets the largest rotor speed
-``sqrt(T_max / k_eta)`` (809 rad/s for the paper's 19.6-N rotors). RotorPy's motor lag acts on rotor *speed*; for small steps it is quadguard's
-lag on thrust (``T = k_eta w^2``, ``T' = 2 k_eta w w'``).
+``sqrt(T_max / k_eta)`` (809 rad/s for the paper's 19.6-N rotors). RotorPy's motor
+lag acts on rotor *speed*; for small steps it is quadguard's lag on thrust
+(``T = k_eta w^2``, ``T' = 2 k_eta w w'``).
 
 The aerodynamic coefficients are RotorPy's AscTec Hummingbird (0.5 kg, arm 0.17 m)
 scaled to the vehicle: rotor drag and induced inflow so that the drag per newton of
