@@ -53,7 +53,11 @@ def _release_compiled_programs():
 # runs them and compiles the run once; every other module is a group of its own, so that
 # `--dist loadgroup` (the Makefile's) places each module whole on one worker, as
 # `--dist loadfile` would. The hook runs before xdist's own, which reads the mark.
-SHARED_RUNS = {"tests/test_plots.py": "paper-short-run", "tests/test_animation.py": "paper-short-run"}
+SHARED_RUNS = {
+    "tests/test_plots.py": "paper-short-run",
+    "tests/test_animation.py": "paper-short-run",
+    "tests/test_actuators.py": "paper-short-run",
+}
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -64,10 +68,24 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session")
-def paper_short_run():
-    """The paper scenario's first 2 s under the default controller, for the tests of what
-    is drawn and written from a run (figures, animation), which need a real run but not
-    a long one. Its arrays outlive the module-end release of compiled programs above."""
+def paper_short_runs():
+    """The paper scenario's first 2 s under the default controller, as it is
+    (``"default"``: the figures and animation drawn from a run) and with its thrust limit
+    below hover (``"thrust_limited"``: how saturation is reported, tests/test_actuators.py).
+    F_max is an array leaf, so one compilation serves both. The arrays outlive the
+    module-end release of compiled programs above."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
     import quadguard as qg
 
-    return qg.simulate(qg.scenarios.paper(duration=2.0), qg.CompositeBarrier())
+    sc = qg.scenarios.paper(duration=2.0)
+    limited = eqx.tree_at(lambda s: s.plant.F_max, sc, jnp.asarray(0.9 * 4.0 * 9.81, dtype=jnp.float64))
+    ctrl = qg.CompositeBarrier()
+    return {"default": qg.simulate(sc, ctrl), "thrust_limited": qg.simulate(limited, ctrl)}
+
+
+@pytest.fixture(scope="session")
+def paper_short_run(paper_short_runs):
+    """The paper scenario's first 2 s under the default controller (see above)."""
+    return paper_short_runs["default"]

@@ -7,9 +7,7 @@ import pytest
 
 import quadguard as qg
 from quadguard import metrics
-from quadguard.control import CompositeBarrier
 from quadguard.model.rigid_body import PlantState, plant_vector_field
-from quadguard.scenario.spec import replace
 from quadguard.scenario.builtin import paper_actuator_limits
 
 SC = qg.scenarios.paper()
@@ -51,11 +49,11 @@ def test_hover_is_an_equilibrium_with_the_limits_on():
 
 
 @pytest.mark.slow
-def test_a_thrust_limit_below_the_demand_is_reported():
-    """With F_max under the hover thrust the plant delivers F_max, the summary says for
-    how long and by how much the demand exceeded it, and the vehicle sinks (z grows)."""
-    sc = replace(qg.scenarios.paper(duration=1.0), lambda s: s.plant.F_max, 0.9 * 4.0 * 9.81)
-    r = qg.simulate(sc, CompositeBarrier())
+def test_a_thrust_limit_below_the_demand_is_reported(paper_short_runs):
+    """With F_max under the hover thrust (0.9 m g, the paper run's first 2 s) the plant
+    delivers F_max, the summary says for how long and by how much the demand exceeded
+    it, and the vehicle sinks (z grows)."""
+    r = paper_short_runs["thrust_limited"]
     sat = metrics.summary(r)["saturation"]["thrust"]
     assert sat["limit"] == pytest.approx(0.9 * 39.24)
     assert sat["peak_delivered"] == pytest.approx(sat["limit"])

@@ -194,11 +194,12 @@ def step1_residual(ctrl, sf, s, p, p_a, va_hat, delta_hat, vp=None):
 #: as printed, the default and D9: the per-attacker sums are one code path for every
 #: variant (each case is a compilation of its own, the suite's largest cost)
 # opt-in variants that are each a compilation of 30-50 s, run with `make test-studies`:
-# D9 and D10, and `unfiltered` and `raw-attacker`, whose arithmetic without a [sensing]
-# table is the default's; and three of the earlier defaults, whose code paths the default
+# D9 and D10; `unfiltered` and `raw-attacker`, whose arithmetic without a [sensing]
+# table is the default's, and `delivery-gated`, whose position loop is the default's
+# (D17 gates the attitude adaptation, tests/test_delivery_gate.py); and three of the earlier defaults, whose code paths the default
 # suite keeps in the default (D7's rows with D6 and D8), `weighted` (the composite Step 1
 # with D1, D4, D5) and `printed`: `rows` (D1-D7), `observer` (D1-D6), `regularised` (D1-D3)
-IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered", "raw-attacker", "rows", "observer", "regularised")
+IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered", "raw-attacker", "delivery-gated", "rows", "observer", "regularised")
 IDENTITY_CASES = [
     pytest.param(v, seed, 1, marks=pytest.mark.study) if v in IDENTITY_STUDIES else (v, seed, 1)
     for v in VARIANTS

@@ -80,7 +80,8 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     F, tau, rotors_dot = plant.deliver(out.F, out.tau, y.rotors)
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
     p_a_dot = attacker_velocities(scenario.attackers, y.plant.p, y.p_a)
-    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=out.state_dot, rotors=rotors_dot)
+    controller_dot = controller.state_dot_given(y.controller, out, scenario.knowledge, plant.allocated)
+    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=controller_dot, rotors=rotors_dot)
 
 
 def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedLoopState:
@@ -247,7 +248,8 @@ def control_sample(scenario: Scenario, controller: AbstractController, k, y: Clo
         line, seen_plant, seen_p_a = sensing.observe(line, k, y.plant, y.p_a)
     out = controller(k * T, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     flags = _event_flags(scenario, controller, y, out.u[2])
-    ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, out.state_dot)
+    state_dot = controller.state_dot_given(y.controller, out, scenario.knowledge, scenario.plant.allocated)
+    ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, state_dot)
     return out, flags, ctrl, line, (seen_plant, seen_p_a)
 
 

@@ -18,13 +18,21 @@ Two forms of the stabilising function are selectable:
 
 Optionally (deviation D3) ``rhohat_J`` is kept non-negative by projection, which
 the proof of (40)-(43) needs and the sigma-modified law (42) alone does not give.
+
+Optionally (deviation D17) the adaptation integrates only the torque the mixer
+delivers: :meth:`AttitudeLoop.gate` scales the error-driven parts of (42), (43) and
+D5's integral by the fraction ``kappa`` of the demanded torque that the actuators
+allocate, leaving the sigma-modification as it is. The loop is told ``kappa`` by the
+closed loop; it never sees the limits.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -94,6 +102,8 @@ class AttitudeSignals(NamedTuple):
     z_omega: Vec3
     Xi: Scalar
     Theta_ref: Vec3  # what the loop tracks: Theta_d (printed) or Theta_c (filtered)
+    rho_drive: Scalar  # the error-driven part of (42), n_rho_J (Psi z_omega)^T taubar
+    mu_drive: Scalar  # the error-driven part of (43)
 
 
 def _spectral_norm(A: Float[Array, "3 3"]) -> Scalar:
@@ -115,6 +125,9 @@ class AttitudeLoop(eqx.Module):
             damping ratio ``zeta_I`` of the z_Theta subsystem ``z'' + k z' + k_I z = 0``,
             ``k = K_Theta + nu/2``, so ``k_I = (k / (2 zeta_I))^2``; ``None`` turns it
             off (as printed). Needs the command filter.
+        delivery_gate: the adaptation sees only the torque delivered (deviation D17):
+            the closed loop passes the delivered fraction to :meth:`gate`. ``False``:
+            (42), (43) as printed, integrating whatever the torque demand.
     """
 
     command_filter: float | None = eqx.field(static=True, default=20.0)
@@ -122,6 +135,7 @@ class AttitudeLoop(eqx.Module):
     eps_tau: float | None = eqx.field(static=True, default=None)
     rho_min: float = eqx.field(static=True, default=0.0)
     integral_damping: float | None = eqx.field(static=True, default=None)
+    delivery_gate: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.integral_damping is not None:
@@ -210,10 +224,10 @@ class AttitudeLoop(eqx.Module):
         scale_sq = (tau_bar @ tau_bar) * state.rho_J_hat**2
         tau = -Psi_z * scale_sq / jnp.sqrt((Psi_z @ Psi_z) * scale_sq + eps2)
         # (42), (43)
-        rho_dot = gains.n_rho_J * (Psi_z @ tau_bar) - gains.sigma_rho_J * state.rho_J_hat
-        if self.rho_projection:
-            rho_dot = jnp.where((state.rho_J_hat <= self.rho_min) & (rho_dot < 0.0), 0.0, rho_dot)
-        mu_dot = gains.n_mu_J * robust_gain(zXi_sq, eps_r) - gains.sigma_mu_J * state.mu_J_hat
+        rho_drive = gains.n_rho_J * (Psi_z @ tau_bar)
+        mu_drive = gains.n_mu_J * robust_gain(zXi_sq, eps_r)
+        rho_dot = self._project(state.rho_J_hat, rho_drive - gains.sigma_rho_J * state.rho_J_hat)
+        mu_dot = mu_drive - gains.sigma_mu_J * state.mu_J_hat
 
         state_dot = AttitudeState(
             rho_J_hat=rho_dot,
@@ -222,5 +236,42 @@ class AttitudeLoop(eqx.Module):
             Theta_c_dot=Theta_c_ddot,
             xi=z_Theta if self.integral_damping is not None else jnp.zeros(3),
         )
-        signals = AttitudeSignals(tau=tau, z_Theta=z_Theta, z_omega=z_omega, Xi=Xi, Theta_ref=Theta_ref)
+        signals = AttitudeSignals(
+            tau=tau,
+            z_Theta=z_Theta,
+            z_omega=z_omega,
+            Xi=Xi,
+            Theta_ref=Theta_ref,
+            rho_drive=rho_drive,
+            mu_drive=mu_drive,
+        )
         return signals, state_dot
+
+    def _project(self, rho_J_hat: Scalar, rho_dot: Scalar) -> Scalar:
+        """D3: no decrease of ``rhohat_J`` at or below its floor."""
+        if not self.rho_projection:
+            return rho_dot
+        return jnp.where((rho_J_hat <= self.rho_min) & (rho_dot < 0.0), 0.0, rho_dot)
+
+    def gate(
+        self,
+        state: AttitudeState,
+        state_dot: AttitudeState,
+        rho_drive: Scalar,
+        mu_drive: Scalar,
+        gains: AttitudeGains,
+        kappa: Scalar,
+    ) -> AttitudeState:
+        """Deviation D17: the loop's state derivative when the actuators deliver the
+        fraction ``kappa`` in [0, 1] of the demanded torque. The error-driven parts of
+        (42), (43) and D5's integral are scaled by ``kappa``; the sigma-modification is
+        not, so under saturation the estimates decay instead of winding up. Where
+        ``kappa = 1`` the derivative is ``state_dot``, to the bit. ``rho_drive`` and
+        ``mu_drive`` are the :class:`AttitudeSignals` of the same evaluation."""
+        gated = dataclasses.replace(
+            state_dot,
+            rho_J_hat=self._project(state.rho_J_hat, kappa * rho_drive - gains.sigma_rho_J * state.rho_J_hat),
+            mu_J_hat=kappa * mu_drive - gains.sigma_mu_J * state.mu_J_hat,
+            xi=kappa * state_dot.xi,
+        )
+        return jax.tree_util.tree_map(lambda g, d: jnp.where(kappa < 1.0, g, d), gated, state_dot)

@@ -75,12 +75,44 @@ class AbstractController(eqx.Module):
         barrier of its own (the default)."""
         return None
 
+    def state_dot_given(self, state: PyTree, out: ControlOutput, knowledge: Knowledge, allocate) -> PyTree:
+        """The derivative of the controller's state once the vehicle's answer to ``out``
+        is known. ``allocate(F, tau) -> (F, tau)`` is what the actuators settle to for
+        that command (the closed loop's mixer and limits, which the controller never
+        sees as numbers, as a flight stack's rate loop is told its mixer's saturation).
+
+        ``out.state_dot`` unchanged, unless the controller's attitude loop has D17's
+        delivery gate: then its adaptation is scaled by the delivered fraction of the
+        torque (:func:`delivered_fraction`, :meth:`AttitudeLoop.gate`)."""
+        loop = getattr(self, "attitude", None)
+        if loop is None or not loop.delivery_gate:
+            return out.state_dot
+        _, tau_delivered = allocate(out.F, out.tau)
+        attitude_dot = loop.gate(
+            state.attitude,
+            out.state_dot.attitude,
+            out.signals["rho_J_drive"],
+            out.signals["mu_J_drive"],
+            knowledge.design.attitude,
+            delivered_fraction(out.tau, tau_delivered),
+        )
+        return eqx.tree_at(lambda d: d.attitude, out.state_dot, attitude_dot)
+
     def check_initial(self, scenario: Scenario) -> None:
         """Raise :class:`~quadguard.scenario.spec.InfeasibleScenarioError` if
         :meth:`initial_barrier_margins` is not positive; nothing to check by default."""
 
 
 # --- what every controller shares: the attitude stage and the filter start ----------
+
+
+def delivered_fraction(tau: Vec3, tau_delivered: Vec3) -> Scalar:
+    """D17's ``kappa``: the share of the demanded torque that is delivered along it,
+    ``clip(tau_delivered . tau / |tau|^2, 0, 1)``; 1 for no demand. Exactly 1 where
+    the torque is delivered as demanded; a uniform mixer's scale where it scales."""
+    tt = tau @ tau
+    kappa = jnp.clip((tau_delivered @ tau) / jnp.where(tt > 0.0, tt, 1.0), 0.0, 1.0)
+    return jnp.where(tt > 0.0, kappa, 1.0)
 
 
 class AttitudeStage(NamedTuple):
@@ -107,6 +139,8 @@ def attitude_stage(loop, t: Scalar, u: Vec3, plant: PlantState, state, knowledge
         "mu_J_hat": state.mu_J_hat,
         "z_Theta": att.z_Theta,
         "Theta_ref": att.Theta_ref,
+        # D17's gate needs the error-driven parts of (42), (43) (AbstractController.state_dot_given)
+        **({"rho_J_drive": att.rho_drive, "mu_J_drive": att.mu_drive} if loop.delivery_gate else {}),
     }
     return AttitudeStage(F=cmd.F, Theta_d=cmd.Theta_d, tau=att.tau, state_dot=att_dot, signals=signals)
 

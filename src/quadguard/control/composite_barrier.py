@@ -302,6 +302,7 @@ class CompositeBarrier(AbstractController):
             "eta-rate": cls(preference="eta"),
             "raw-attacker": cls(attacker_filter=None),
             "unfiltered": cls(position_filter=None, attacker_filter=None),
+            "delivery-gated": cls(attitude=AttitudeLoop(integral_damping=0.5, delivery_gate=True)),
             "disturbance": cls.disturbance_observed(),
             "rows": cls.rows(),
             "weighted": cls.weighted(),

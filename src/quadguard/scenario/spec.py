@@ -144,6 +144,14 @@ class Plant(eqx.Module):
         rotor model; with one, see :meth:`deliver`)."""
         return jnp.clip(F, 0.0, self.F_max), jnp.clip(tau, -self.tau_max, self.tau_max)
 
+    def allocated(self, F: Scalar, tau: Vec3) -> tuple[Scalar, Vec3]:
+        """``(F, tau)`` the actuators settle to for this command: the clipped command
+        without a rotor model; with one, the wrench of the mixer's rotor thrusts (before
+        their lag). What a flight stack's mixer knows of its own saturation."""
+        if self.rotors is None:
+            return self.actuate(F, tau)
+        return self.rotors.wrench(self.rotors.command(F, tau))
+
     def deliver(self, F: Scalar, tau: Vec3, thrusts: Vec4 | None) -> tuple[Scalar, Vec3, Vec4 | None]:
         """``(F, tau)`` the body receives for the commanded ``(F, tau)``, and the rotor
         thrusts' derivative: the clipped command without a rotor model (``thrusts``,
