@@ -283,3 +283,24 @@ def test_the_attacker_filter_wins_back_rotorpy_seed_32_at_the_encounter():
     for k in ("safety", "upper", "lower"):  # measured: 0.828 / 0.249 / 0.0128 m
         assert held.signals[f"margin_{k}"].min() > 0.005, k
     assert held.signals["ctrl_rho_J_hat"].max() < 1.01  # measured: 1.0022, from its start 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.study
+def test_the_delivery_gate_stops_the_attitude_wind_up_that_loses_rotorpy_seed_11():
+    """Issue 10's full case on RotorPy, seed 11. Under the default the rotors saturate
+    at the encounter, (42)-(43) integrate the attitude error against the torque they do
+    not deliver (rho_J_hat from 0.56 to 54), the torque demand reaches 1e3-1e5 N m, the
+    attitude is lost and the vehicle crosses the tube until its thrust turns over at
+    9.07 s, safety kept. With D17 the estimates integrate only the delivered share:
+    rho_J_hat stays within 1.3 and the run completes (docs/deviations.md, D17)."""
+    sc = _full_case(seed=11)
+    stopped = simulate_rotorpy(sc, CompositeBarrier(), check=False)
+    assert stopped.status == "thrust_reversed" and 8.8 < stopped.t[-1] < 9.3
+    assert stopped.signals["margin_safety"].min() > 0
+    assert stopped.signals["ctrl_rho_J_hat"].max() > 20.0  # measured: 54
+    held = simulate_rotorpy(sc, CompositeBarrier.variants()["delivery-gated"], check=False)
+    assert held.ok, held.message
+    for k in ("safety", "upper", "lower"):  # measured: 0.907 / 0.208 / 0.0061 m
+        assert held.signals[f"margin_{k}"].min() > 0.003, k
+    assert held.signals["ctrl_rho_J_hat"].max() < 1.5  # measured: 1.24, from its start 1.0
