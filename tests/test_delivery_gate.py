@@ -129,23 +129,33 @@ def _expected_rho_dot(sc, out, state, kappa):
     return float(kappa * out.signals["rho_J_drive"] - sc.design.attitude.sigma_rho_J * state.attitude.rho_J_hat)
 
 
+def test_the_variant_is_the_default_with_the_gate():
+    assert CompositeBarrier.variants()["delivery-gated"] == CompositeBarrier(
+        attitude=AttitudeLoop(integral_damping=0.5, delivery_gate=True)
+    )
+    assert not CompositeBarrier().attitude.delivery_gate
+
+
 def test_the_closed_loop_tells_the_gate_what_the_actuators_allocate():
-    """Both loops pass the vehicle's allocation of the command to the gate. On the paper
-    run at t = 0 the yaw torque demanded (1.39 N m) is over the yaw limit (0.628 N m),
-    so the continuous loop's rho_J_hat' is (42) with its drive scaled by the delivered
-    share, where the law's own output carries (42) itself. Under sampled control with four rotors
-    the share is that of the mixer's rotor thrusts, and the controller's Euler step
-    carries it."""
+    """Both loops pass the vehicle's allocation of the command to the gate, for any
+    controller with the attitude loop (here the potential-field baseline, whose law
+    compiles in a fraction of M_1's time; RotorPy seed 11 flies M_1's, in
+    tests/test_rotorpy.py). On the paper scenario at t = 0 the yaw torque demanded is
+    over the yaw limit (0.628 N m), so the continuous loop's rho_J_hat' is (42) with
+    its drive scaled by the delivered share, where the law's own output carries (42)
+    itself. Under sampled control with four rotors the share is that of the mixer's
+    rotor thrusts, and the controller's Euler step carries it."""
     from quadguard.control.base import first_output
+    from quadguard.control.potential_field import PotentialField
     from quadguard.scenario.file import load
     from quadguard.simulate import closed_loop_vector_field, control_sample, initial_state
 
-    gated = CompositeBarrier.variants()["delivery-gated"]
+    gated = PotentialField(attitude=GATED)
     sc = scenarios.paper(duration=1.0)
     y = initial_state(sc, gated)
     out = first_output(gated, sc, y.controller)
     kappa = float(delivered_fraction(out.tau, sc.plant.allocated(out.F, out.tau)[1]))
-    assert 0.3 < kappa < 0.6  # the yaw limit binds
+    assert 0.0 < kappa < 1.0  # the yaw limit binds
     dy = eqx.filter_jit(closed_loop_vector_field)(jnp.asarray(0.0), y, (sc, gated))
     assert float(dy.controller.attitude.rho_J_hat) == pytest.approx(_expected_rho_dot(sc, out, y.controller, kappa), rel=1e-12)
     # ungated, the same evaluation's rho_J_hat' is (42) itself
