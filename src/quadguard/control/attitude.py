@@ -226,8 +226,7 @@ class AttitudeLoop(eqx.Module):
         # (42), (43)
         rho_drive = gains.n_rho_J * (Psi_z @ tau_bar)
         mu_drive = gains.n_mu_J * robust_gain(zXi_sq, eps_r)
-        rho_dot = self._project(state.rho_J_hat, rho_drive - gains.sigma_rho_J * state.rho_J_hat)
-        mu_dot = mu_drive - gains.sigma_mu_J * state.mu_J_hat
+        rho_dot, mu_dot = self._adaptation(state, rho_drive, mu_drive, gains)
 
         state_dot = AttitudeState(
             rho_J_hat=rho_dot,
@@ -247,11 +246,17 @@ class AttitudeLoop(eqx.Module):
         )
         return signals, state_dot
 
-    def _project(self, rho_J_hat: Scalar, rho_dot: Scalar) -> Scalar:
-        """D3: no decrease of ``rhohat_J`` at or below its floor."""
-        if not self.rho_projection:
-            return rho_dot
-        return jnp.where((rho_J_hat <= self.rho_min) & (rho_dot < 0.0), 0.0, rho_dot)
+    def _adaptation(
+        self, state: AttitudeState, rho_drive: Scalar, mu_drive: Scalar, gains: AttitudeGains, kappa=None
+    ) -> tuple[Scalar, Scalar]:
+        """(42), (43): ``rhohat_J'`` (with D3's projection) and ``muhat_J'`` from their
+        error-driven parts, those scaled by ``kappa`` for D17 (``None``: as printed)."""
+        if kappa is not None:
+            rho_drive, mu_drive = kappa * rho_drive, kappa * mu_drive
+        rho_dot = rho_drive - gains.sigma_rho_J * state.rho_J_hat
+        if self.rho_projection:  # D3: no decrease of rhohat_J at or below its floor
+            rho_dot = jnp.where((state.rho_J_hat <= self.rho_min) & (rho_dot < 0.0), 0.0, rho_dot)
+        return rho_dot, mu_drive - gains.sigma_mu_J * state.mu_J_hat
 
     def gate(
         self,
@@ -268,10 +273,6 @@ class AttitudeLoop(eqx.Module):
         not, so under saturation the estimates decay instead of winding up. Where
         ``kappa = 1`` the derivative is ``state_dot``, to the bit. ``rho_drive`` and
         ``mu_drive`` are the :class:`AttitudeSignals` of the same evaluation."""
-        gated = dataclasses.replace(
-            state_dot,
-            rho_J_hat=self._project(state.rho_J_hat, kappa * rho_drive - gains.sigma_rho_J * state.rho_J_hat),
-            mu_J_hat=kappa * mu_drive - gains.sigma_mu_J * state.mu_J_hat,
-            xi=kappa * state_dot.xi,
-        )
+        rho_dot, mu_dot = self._adaptation(state, rho_drive, mu_drive, gains, kappa)
+        gated = dataclasses.replace(state_dot, rho_J_hat=rho_dot, mu_J_hat=mu_dot, xi=kappa * state_dot.xi)
         return jax.tree_util.tree_map(lambda g, d: jnp.where(kappa < 1.0, g, d), gated, state_dot)
