@@ -76,7 +76,7 @@ def cache_dir(tmp_path_factory):
 def reference(tmp_path_factory):
     """The sweep, computed in this process without interruption."""
     out = tmp_path_factory.mktemp("sweep-ref")
-    outcome = run_sweep(CONFIG, out, chunk_size=CHUNK, figures=True)
+    outcome = run_sweep(CONFIG, out, chunk_size=CHUNK, workers=2, figures=True)  # two chunks at a time
     return out, outcome
 
 
@@ -232,6 +232,19 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
         assert rows[key][i] == pytest.approx(summ[key], abs=1e-3), (i, key)
     # one compilation served every chunk of the in-process sweep
     assert len(outcome.compile_events) == 1 and outcome.n_chunks == 10
+
+
+@pytest.mark.slow
+@pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
+def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
+    """The reference sweep ran two chunks at once (threads sharing one compiled
+    program); one at a time gives the same table to the bit, and compiles nothing."""
+    ref_out, _ = reference
+    serial = run_sweep(CONFIG, tmp_path / "serial", chunk_size=CHUNK, workers=1, figures=False)
+    assert serial.compile_events == []  # the reference's program, from this process's memo
+    assert read_runs(tmp_path / "serial") == read_runs(ref_out)
+    with pytest.raises(SweepError, match="--workers must be a whole number >= 1"):
+        run_sweep(CONFIG, tmp_path / "bad", chunk_size=CHUNK, workers=0)
 
 
 @pytest.mark.slow

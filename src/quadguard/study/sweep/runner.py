@@ -424,6 +424,55 @@ def compute_chunk_on_worker(payload: str, c: int, chunk_size: int) -> dict[str, 
     return compute_chunk(payload, c, chunk_size)
 
 
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity, not the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: int):
+    """Compute ``chunks`` in this process, ``workers`` at a time, yielding each result as
+    it finishes.
+
+    One chunk is one XLA program, and its while loop runs on one core: a batch's
+    lanes advance in lockstep, and XLA's CPU backend does not split such small
+    operations across threads. Chunks are independent, so ``workers`` threads run
+    that many programs at once; XLA releases the GIL while a program runs. The
+    program is compiled once, before the threads start, and shared by them.
+    """
+    if workers <= 1 or len(chunks) <= 1:
+        for c in chunks:
+            yield compute_chunk(payload, c, chunk_size)
+        return
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    hits = _compiled_chunk.cache_info().hits
+    _, compile_s = _compiled_chunk(payload, chunk_size)  # alone, before the threads
+    compiled_here = _compiled_chunk.cache_info().hits == hits
+    pending = iter(chunks)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="quadguard-chunk") as pool:
+
+        def submit():
+            c = next(pending, None)
+            if c is not None:  # at most `workers` chunks in flight: memory is workers x a chunk
+                running.add(pool.submit(compute_chunk, payload, c, chunk_size))
+
+        running: set = set()
+        for _ in range(workers):
+            submit()
+        while running:
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                submit()
+                res = fut.result()
+                if compiled_here:  # the compilation above is this call's, reported once
+                    res = {**res, "compiled": True, "compile_s": compile_s}
+                    compiled_here = False
+                yield res
+
+
 def _dask_submit(address, payload: str, chunks: list[int], chunk_size: int, tag: str):
     """Yield chunk results from a Dask cluster as they finish."""
     try:
@@ -454,6 +503,7 @@ def run_sweep(
     memory: int | str = DEFAULT_MEMORY,
     chunk_size: int | None = None,
     dask: Any = None,
+    workers: int | None = None,
     figures: bool = True,
     quiet: bool = True,
     max_chunks: int | None = None,
@@ -469,6 +519,10 @@ def run_sweep(
         chunk_size: runs per chunk (overrides ``memory``).
         dask: a scheduler address (``"tcp://host:8786"``) or a
             ``dask.distributed.Client``; ``None`` computes in this process.
+        workers: chunks computed at once in this process (``None``: one per available
+            core, :func:`available_cores`). Each holds a chunk's memory, so an
+            automatic chunk size divides ``memory`` among them. Results do not depend
+            on it.
         figures: write the figures (costs a full re-simulation of the worst runs).
         quiet: no progress bar.
         max_chunks: stop after computing this many chunks (for tests and for
@@ -482,9 +536,14 @@ def run_sweep(
 
     t_start = time.perf_counter()
     prep = prepare(config)
+    if workers is None:
+        workers = 1 if dask is not None else available_cores()
+    elif not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
+        raise SweepError(f"--workers must be a whole number >= 1; got {workers!r}")
     if chunk_size is None:
         mem = parse_memory(memory) if isinstance(memory, str) else int(memory)
-        chunk_size = chunk_size_for(prep, mem)
+        # each worker holds one chunk; and with several workers, at least one chunk each
+        chunk_size = min(chunk_size_for(prep, mem // workers), -(-prep.config.n // workers))
     elif not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise SweepError(f"--chunk-size must be a whole number >= 1; got {chunk_size!r}")
     store = Store.open(Path(out), prep.identity, prep.identity_hash, chunk_size)
@@ -504,8 +563,11 @@ def run_sweep(
         try:
             if missing:
                 if dask is None:
-                    progress.note(f"compiling the batched closed loop ({chunk_size} runs per chunk) ...")
-                    results = (compute_chunk(payload, c, chunk_size) for c in missing)
+                    progress.note(
+                        f"compiling the batched closed loop ({chunk_size} runs per chunk, "
+                        f"{min(workers, len(missing))} at a time) ..."
+                    )
+                    results = _local_compute(payload, missing, chunk_size, workers)
                 else:
                     progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
                     results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
@@ -715,7 +777,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
         observer_bandwidth=args.observer_bandwidth,
         max_steps=args.max_steps,
     )
-    return config, {"memory": args.memory, "chunk_size": args.chunk_size}
+    return config, {"memory": args.memory, "chunk_size": args.chunk_size, "workers": args.workers}
 
 
 def _cmd_sweep(args) -> int:
@@ -745,6 +807,7 @@ def _cmd_sweep(args) -> int:
         memory=options["memory"],
         chunk_size=options["chunk_size"],
         dask=args.dask,
+        workers=options["workers"],
         figures=not args.no_figures,
         quiet=args.quiet,
     )
@@ -792,6 +855,10 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--max-steps", dest="max_steps", type=int, default=None, metavar="N",
         help="each run's solver-step budget; a run that needs more stops as max_steps_reached (default: the scenario's)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, metavar="K",
+        help="chunks computed at once in this process (default: one per available core)",
     )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
