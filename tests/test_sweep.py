@@ -245,6 +245,8 @@ def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
     assert read_runs(tmp_path / "serial") == read_runs(ref_out)
     with pytest.raises(SweepError, match="--workers must be a whole number >= 1"):
         run_sweep(CONFIG, tmp_path / "bad", chunk_size=CHUNK, workers=0)
+    with pytest.raises(SweepError, match="with --dask the cluster's workers compute them"):
+        run_sweep(CONFIG, tmp_path / "bad", chunk_size=CHUNK, workers=2, dask="tcp://127.0.0.1:1")
 
 
 @pytest.mark.slow
@@ -420,7 +422,10 @@ def test_cli_reports_bad_input_on_one_line(tmp_path, capsys):
     assert code == 2 and "did you mean 'p_a0'" in err and len(err.strip().splitlines()) == 1
     code = main(["sweep", "--out", str(tmp_path / "y"), "--n", "0"])
     assert code == 2 and "--n must be" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists()
+    code = main(["sweep", "--out", str(tmp_path / "z"), "--n", "3", "--workers", "0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--workers must be a whole number >= 1" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
     with pytest.raises(QuadguardError):
         SweepConfig(scenario_ref="paper", seed=-1)
 

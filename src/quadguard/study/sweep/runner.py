@@ -536,6 +536,8 @@ def run_sweep(
 
     t_start = time.perf_counter()
     prep = prepare(config)
+    if workers is not None and dask is not None:
+        raise SweepError("--workers sets how many chunks this process computes at once; with --dask the cluster's workers compute them: give one of the two")
     if workers is None:
         workers = 1 if dask is not None else available_cores()
     elif not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
