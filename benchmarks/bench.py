@@ -25,7 +25,8 @@ speed):
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
   paper's full 20-s horizon in a fresh process, with its violation rates, in chunks of 64
-  with a step budget of 6,000 per run (``T20_OPTIONS``).
+  with a step budget of 6,000 per run (``T20_OPTIONS``), one chunk per core at once
+  (the sweep's default ``--workers``).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
 Prints a table and writes the same numbers, the machine description and notes to
@@ -303,6 +304,7 @@ def bench_sweep_cli(
         "wall_s": child["wall_s"],
         "peak_rss_mb": child["peak_rss_mb"],
         "chunk_size": manifest["chunk_size"],
+        "workers": len(os.sched_getaffinity(0)),  # quadguard sweep's default: one chunk per core at once
         "timing": report.get("timing"),
         "rates": {k: v["rate"] for k, v in report["rates"].items()},
         "status_counts": report["status_counts"],
