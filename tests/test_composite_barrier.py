@@ -203,7 +203,7 @@ IDENTITY_STUDIES = ("lookahead", "governed", "unfiltered", "raw-attacker", "deli
 IDENTITY_CASES = [
     pytest.param(v, seed, 1, marks=pytest.mark.study) if v in IDENTITY_STUDIES else (v, seed, 1)
     for v in VARIANTS
-    if v not in ("disturbance", "tube-cbf", "eta-rate")  # D13 and D14 have their own identity tests below
+    if v not in ("disturbance", "tube-cbf", "eta-rate", "eta-blend")  # D13, D14, D14b have their own identity tests below
     for seed in ((0, 1) if v == "governed" else (0, 1, 2))
 ] + [
     pytest.param("disturbance", 0, 1, marks=pytest.mark.study),
@@ -311,15 +311,39 @@ def test_identity_holds_with_d13s_tube_row(seed):
     assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
 
 
-@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.study)])  # seed 1: two attackers, a compilation of its own
-def test_identity_holds_with_d14s_preference(seed):
-    """D14 changes only the tracking preference, which enters Step 1's objective and
-    not its rows, so the identity holds with D14's alpha_v as with D7's."""
-    ctrl = VARIANTS["eta-rate"]
-    assert ctrl == dataclasses.replace(VARIANTS["default"], preference="eta")
+@pytest.mark.parametrize(
+    "seed,variant,preference",
+    [
+        (0, "eta-rate", "eta"),
+        pytest.param(1, "eta-rate", "eta", marks=pytest.mark.study),  # two attackers, a compilation of its own
+        pytest.param(0, "eta-blend", "blend", marks=pytest.mark.study),
+    ],
+)
+def test_identity_holds_with_d14s_preference(seed, variant, preference):
+    """D14 (and D14b) change only the tracking preference, which enters Step 1's
+    objective and not its rows, so the identity holds with their alpha_v as with D7's."""
+    ctrl = VARIANTS[variant]
+    assert ctrl == dataclasses.replace(VARIANTS["default"], preference=preference)
     plant, p_a, st, pa_dot, N1 = random_state(410 + seed, ctrl, 1 + seed)
     lhs, rhs = _identity_sides(ctrl, plant, p_a, st, pa_dot, N1)
     assert abs(float(lhs - rhs)) / (1.0 + abs(float(lhs))) < 1e-9, (float(lhs), float(rhs))
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_d14b_is_d1_with_lambda_scaled_by_eta_e_over_its_norm(seed):
+    """D14b takes, state by state, the less regularised of D11 and D14: D14's inverse on
+    grad eta_e with lambda^2 / (1 + eta_e^2). That is D7's preference with
+    lambda |eta_e| / sqrt(1 + eta_e^2): D14's lambda |eta_e| near the target, D11's own
+    lambda far from it."""
+    d14b = VARIANTS["eta-blend"]
+    plant, p_a, st, _, _ = random_state(420 + seed, d14b, 1 + seed)
+    vo = st.observer.v_a_hat
+    sf = d14b.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    e = abs(float(sf.eta_e))
+    lam = d14b.regularisation * e / np.sqrt(1.0 + e**2)
+    d1 = dataclasses.replace(VARIANTS["default"], regularisation=lam)
+    ref = d1.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
+    np.testing.assert_allclose(np.asarray(sf.alpha_v), np.asarray(ref.alpha_v), rtol=1e-11, atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(2))

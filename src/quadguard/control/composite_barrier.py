@@ -175,7 +175,10 @@ class CompositeBarrier(AbstractController):
             normal eta_e grad eta_e vanishes at the target, so that the regularisation
             takes the preference back to a0 in a band |eta_e| < lambda / |grad eta_e|
             about it; or ``"eta"`` (D14), the same inverse of the same condition divided
-            by eta_e, on eta_e's own rate, whose normal grad eta_e does not vanish there.
+            by eta_e, on eta_e's own rate, whose normal grad eta_e does not vanish there;
+            or ``"blend"`` (D14b), at each state the less regularised of the two:
+            D14's inverse with lambda^2 / (1 + eta_e^2), so D14 at the target and D11
+            towards the walls, where D14's lambda |eta_e| outgrows D11's lambda.
         tracking_cap: D12, m/s: the most the tracking row may move the velocity
             reference along its normal (a cap on its multiplier, a Huber penalty on its
             slack: :func:`~quadguard.control.qp.project_rows`); ``None``: no cap, D7's
@@ -214,7 +217,7 @@ class CompositeBarrier(AbstractController):
     tracking_softness: float = eqx.field(static=True, default=1.0)
     tracking_cap: float | None = eqx.field(static=True, default=None)
     tube_bound: Literal["growth", "cbf"] = eqx.field(static=True, default="growth")
-    preference: Literal["squared", "eta"] = eqx.field(static=True, default="squared")
+    preference: Literal["squared", "eta", "blend"] = eqx.field(static=True, default="squared")
     yield_path_speed: bool = eqx.field(static=True, default=False)
     attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
@@ -226,9 +229,9 @@ class CompositeBarrier(AbstractController):
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
-        if self.preference not in ("squared", "eta"):
-            raise ValueError(f"CompositeBarrier.preference must be 'squared' or 'eta'; got {self.preference!r}")
-        if self.preference == "eta" and self.step1 != "rows":
+        if self.preference not in ("squared", "eta", "blend"):
+            raise ValueError(f"CompositeBarrier.preference must be 'squared', 'eta' or 'blend'; got {self.preference!r}")
+        if self.preference != "squared" and self.step1 != "rows":
             raise ValueError("CompositeBarrier.preference='eta' (D14) is D7's tracking preference: it needs step1='rows'")
         if self.tube_bound not in ("growth", "cbf"):
             raise ValueError(f"CompositeBarrier.tube_bound must be 'growth' or 'cbf'; got {self.tube_bound!r}")
@@ -300,6 +303,7 @@ class CompositeBarrier(AbstractController):
             "governed": cls(governor=PathSpeedGovernor()),
             "tube-cbf": cls(tube_bound="cbf"),
             "eta-rate": cls(preference="eta"),
+            "eta-blend": cls(preference="blend"),
             "raw-attacker": cls(attacker_filter=None),
             "unfiltered": cls(position_filter=None, attacker_filter=None),
             "delivery-gated": cls(attitude=AttitudeLoop(integral_damping=0.5, delivery_gate=True)),
@@ -371,7 +375,7 @@ class CompositeBarrier(AbstractController):
         eta_grads = None  # D14: the tracking row's gradients of eta_e itself
         e_e = eta_e(geo.d_e, geo.Omega_H, mission.eps)
         if self.step1 == "rows":  # the two rows' barriers (tracking; safety), their gradients and sums
-            eta_pref = self.preference == "eta"
+            eta_pref = self.preference != "squared"
 
             def rows_fn(s_, p_, pa_, vp_):
                 b = _row_barriers(barrier_terms(mission, s_, p_, pa_, vp_, self.lookahead))
@@ -500,7 +504,13 @@ class CompositeBarrier(AbstractController):
             g1_sq = jnp.sum(g_1**2, axis=1)
             robust_e = delta_hat @ (e_e * g1_sq / jnp.sqrt(e_e**2 * g1_sq + eps_r**2))
             n = -K[0] * e_e - g_s * v_d + g_1.ravel() @ va_hat.ravel() - robust_e
-            alpha_e = self._d1(a0, g_p, n, self.attacker_authority * jnp.sum(g1_sq))
+            authority = self.attacker_authority * jnp.sum(g1_sq)
+            if self.preference == "blend":
+                # D14b: (s g, s n, s^2 mu |g_1|^2) with s^2 = 1 + eta_e^2 is the inverse on g with
+                # lambda^2 / s^2: D14's lambda at the target, D11's lambda / |eta_e| far from it
+                scale = jnp.sqrt(1.0 + e_e**2)
+                g_p, n, authority = scale * g_p, scale * n, scale**2 * authority
+            alpha_e = self._d1(a0, g_p, n, authority)
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.tube_bound == "cbf":  # the tube row as a CBF on h = (c_e^2 - eta_e^2)/2: slack at the target
             allowed = allowed.at[0].set(0.5 * gamma[0] * (c[0] ** 2 - eta[0] ** 2) + comp[0])
