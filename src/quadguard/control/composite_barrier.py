@@ -232,7 +232,9 @@ class CompositeBarrier(AbstractController):
         if self.preference not in ("squared", "eta", "blend"):
             raise ValueError(f"CompositeBarrier.preference must be 'squared', 'eta' or 'blend'; got {self.preference!r}")
         if self.preference != "squared" and self.step1 != "rows":
-            raise ValueError("CompositeBarrier.preference='eta' (D14) is D7's tracking preference: it needs step1='rows'")
+            raise ValueError(
+                f"CompositeBarrier.preference={self.preference!r} (D14, D14b) is D7's tracking preference: it needs step1='rows'"
+            )
         if self.tube_bound not in ("growth", "cbf"):
             raise ValueError(f"CompositeBarrier.tube_bound must be 'growth' or 'cbf'; got {self.tube_bound!r}")
         if self.tracking_cap is not None and not self.tracking_cap > 0:
