@@ -440,12 +440,15 @@ class CompositeBarrier(AbstractController):
             slack=slack,
         )
 
-    def _d1(self, a0: Vec3, G: Vec3, n: Scalar, authority: Scalar | float = 0.0) -> Vec3:
+    def _d1(
+        self, a0: Vec3, G: Vec3, n: Scalar, authority: Scalar | float = 0.0, lambda_scale: Scalar | float = 1.0
+    ) -> Vec3:
         """D1's regularised inverse of ``G^T alpha = n``: ``a0 + G (n - G^T a0) / (|G|^2 + lambda^2)``
         (with ``a0 = 0`` and ``lambda = 0``, the minimum-norm inverse of (18)); the minimiser of
         ``(G^T alpha - n)^2 + (lambda^2 + authority) |alpha - a0|^2``. D11 passes the
-        attackers' authority over the barrier, ``mu |G_1|^2``, in ``authority``."""
-        return a0 + G * (n - G @ a0) / (G @ G + self.regularisation**2 + authority)
+        attackers' authority over the barrier, ``mu |G_1|^2``, in ``authority``; D14b passes
+        the state's factor on lambda^2 in ``lambda_scale``."""
+        return a0 + G * (n - G @ a0) / (G @ G + lambda_scale * self.regularisation**2 + authority)
 
     def _rows(self, knowledge, s, d_a, per_barrier, v_d, va_hat, delta_hat, e_e, e_a, a0, known, eta_grads=None):
         """Step 1 as one decrease condition per barrier, i in (e, a) (D7)::
@@ -506,13 +509,9 @@ class CompositeBarrier(AbstractController):
             g1_sq = jnp.sum(g_1**2, axis=1)
             robust_e = delta_hat @ (e_e * g1_sq / jnp.sqrt(e_e**2 * g1_sq + eps_r**2))
             n = -K[0] * e_e - g_s * v_d + g_1.ravel() @ va_hat.ravel() - robust_e
-            authority = self.attacker_authority * jnp.sum(g1_sq)
-            if self.preference == "blend":
-                # D14b: (s g, s n, s^2 mu |g_1|^2) with s^2 = 1 + eta_e^2 is the inverse on g with
-                # lambda^2 / s^2: D14's lambda at the target, D11's lambda / |eta_e| far from it
-                scale = jnp.sqrt(1.0 + e_e**2)
-                g_p, n, authority = scale * g_p, scale * n, scale**2 * authority
-            alpha_e = self._d1(a0, g_p, n, authority)
+            # D14b: lambda^2 / (1 + eta_e^2), D14's lambda at the target and D11's lambda / |eta_e| far from it
+            lambda_scale = 1.0 / (1.0 + e_e**2) if self.preference == "blend" else 1.0
+            alpha_e = self._d1(a0, g_p, n, self.attacker_authority * jnp.sum(g1_sq), lambda_scale)
         allowed = gamma * eta**2 * (1.0 - jnp.abs(eta) / c) + comp
         if self.tube_bound == "cbf":  # the tube row as a CBF on h = (c_e^2 - eta_e^2)/2: slack at the target
             allowed = allowed.at[0].set(0.5 * gamma[0] * (c[0] ** 2 - eta[0] ** 2) + comp[0])
