@@ -1,7 +1,7 @@
 """quadguard benchmarks: ``make bench`` (``python benchmarks/bench.py --out bench.json``).
 
-Measures, on this machine and with the default solver settings (never loosened for
-speed):
+Measures, on this machine and with the default solver settings (chosen for accuracy:
+docs/numerics.md, "Why rtol 1e-5"; never loosened here for speed):
 
 * ``compile_cold_s`` / ``compile_warm_s`` - the compile time ``quadguard run`` reports
   for the paper scenario in a fresh process, first with an empty persistent
@@ -25,7 +25,7 @@ speed):
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
   paper's full 20-s horizon in a fresh process, with its violation rates, in chunks of 64
-  with a step budget of 6,000 per run (``T20_OPTIONS``), one chunk per core at once
+  with a step budget of 3,000 per run (``T20_OPTIONS``), one chunk per core at once
   (the sweep's default ``--workers``).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
@@ -276,10 +276,11 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: floa
     return out
 
 
-#: the 20-s sweep's execution options: chunks of 64 and a step budget of 6,000 per run (3.7 times the
-#: paper run's 1,611). Without them one chunk of 553 runs had not finished after 17 min: a chunk
-#: runs as long as its slowest run (docs/sweeps.md, "Execution")
-T20_OPTIONS = ("--chunk-size", "64", "--max-steps", "6000")
+#: the 20-s sweep's execution options: chunks of 64 and a step budget of 3,000 per run (3.9 times the
+#: paper run's 766; 6,000 against 1,612 until the tolerances of the twenty-third session). Without
+#: them one chunk of 553 runs had not finished after 17 min: a chunk runs as long as its slowest run
+#: (docs/sweeps.md, "Execution")
+T20_OPTIONS = ("--chunk-size", "64", "--max-steps", "3000")
 
 
 def bench_sweep_cli(

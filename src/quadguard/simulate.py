@@ -7,8 +7,9 @@ compiles, runs, times, and turns the solution into a :class:`SimulationResult` w
 every signal of Figs 4-10 on the saved time grid.
 
 Integration: explicit Runge-Kutta ``Tsit5`` (5th order, 4th-order embedded error
-estimate, FSAL) with a PID step-size controller at ``rtol = 1e-7``, ``atol = 1e-9``
-by default (``SolverSettings``). The loop is moderately stiff around the attacker
+estimate, FSAL) with a PID step-size controller at ``rtol = 1e-5``, ``atol = 1e-7``
+by default (``SolverSettings``): 5e-6 m from a run 10,000 times tighter, and within 8% of
+the step count the loop's fastest mode allows. The loop is moderately stiff around the attacker
 encounter (the timing law's ``K_s = 100``, barrier curvature ``~ 1/eps^2``); an
 adaptive explicit method resolves it with steps of a few ms, which costs less than
 the Jacobians an implicit method would need (each one a derivative of a
@@ -20,8 +21,9 @@ Constraint violations are diffrax events on the signed margins
 interpolant. For a controller whose law is undefined past a violation
 (``terminates_on_violation``) the solve ends there and keeps everything up to it; it also
 ends where the controller's demanded thrust turns over (``u_3 <= 0``), outside the domain
-of the attitude extraction (57)-(59) (a boolean event, at the end of that step), instead
-of grinding through the step budget as the loop diverges.
+of the attitude extraction (57)-(59) (a boolean event on ``ClosedLoopState.reversal``,
+at the end of the step in which a stage saw it), instead of grinding through the step
+budget as the loop diverges.
 
 The plant receives what its actuators deliver (``Plant.actuate``: the thrust and torque
 limits), which the controllers do not know.
@@ -65,6 +67,10 @@ class ClosedLoopState(eqx.Module):
     p_a: Float[Array, "N 3"]  # the attackers' positions, one row each
     controller: PyTree
     rotors: Float[Array, "4"] | None = None  # rotor thrusts, N (with a rotor model)
+    # the integral of max(0, -u_3) dt, a detector rather than physics: exactly 0 while the
+    # demanded thrust along e_3 stays positive (continuous control of a controller that stops
+    # at violations; :func:`solve`)
+    reversal: Float[Array, ""] | None = None
 
 
 def all_finite(y) -> Array:
@@ -81,7 +87,10 @@ def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopS
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
     p_a_dot = attacker_velocities(scenario.attackers, y.plant.p, y.p_a)
     controller_dot = controller.state_dot_given(y.controller, out, scenario.knowledge, plant.allocated)
-    return ClosedLoopState(plant=plant_dot, p_a=p_a_dot, controller=controller_dot, rotors=rotors_dot)
+    reversal_dot = None if y.reversal is None else jnp.maximum(-out.u[2], 0.0)
+    return ClosedLoopState(
+        plant=plant_dot, p_a=p_a_dot, controller=controller_dot, rotors=rotors_dot, reversal=reversal_dot
+    )
 
 
 def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedLoopState:
@@ -109,6 +118,13 @@ def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractCont
 def controller_path_parameter(state: PyTree) -> Scalar:
     """Every quadguard controller carries the path parameter as ``state.s``."""
     return state.s
+
+
+def _physics_norm(error: ClosedLoopState) -> Scalar:
+    """diffrax's RMS norm of the scaled local error, over the closed loop's state without
+    the reversal detector: the steps are those of the physics, with or without it (and its
+    kink where u_3 crosses 0 does not grind the step size down)."""
+    return optx.rms_norm(dataclasses.replace(error, reversal=None))
 
 
 def _solver(name: str):
@@ -160,22 +176,23 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
         return cond
 
     def thrust_reversed(t, y, args, **kwargs):
-        # u_3 > 0 is the domain of the attitude extraction (57)-(59); a boolean event (at
-        # the end of the step where it turns over: u_3 can swing through 0 in microseconds).
-        # diffrax's event root find linearises every condition in t; a boolean one has no
-        # derivative, and stop_gradient keeps that linearisation from tracing the JVP of the
-        # whole controller (a third of the closed loop's trace time, for nothing)
-        t, y = jax.lax.stop_gradient((t, y))
-        return controller(t, y.plant, y.p_a, y.controller, scenario.knowledge).u[2] <= 0.0
+        # u_3 > 0 is the domain of the attitude extraction (57)-(59). A boolean event at the
+        # end of the step in which one of the solver's stages saw u_3 <= 0 (it can swing
+        # through 0 in microseconds): y.reversal, the integral of max(0, -u_3), leaves 0 there.
+        # (It is != 0, not > 0: one of Tsit5's weights is negative.) Reading the detector,
+        # not calling the controller at the step's end, keeps five more copies of the
+        # controller out of the program: a third of its trace and compile time, and a tenth
+        # of each step's cost
+        return y.reversal != 0.0
 
     def nonfinite(t, y, args, **kwargs):
         return ~all_finite(y)
 
-    conds = (
-        tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,)
-        if controller.terminates_on_violation
-        else ()
-    )
+    stops = controller.terminates_on_violation
+    conds = tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,) if stops else ()
+    y0 = initial_state(scenario, controller)
+    if stops:
+        y0 = dataclasses.replace(y0, reversal=jnp.zeros((), dtype=jnp.result_type(float)))
     event = diffrax.Event(
         cond_fn=conds + (nonfinite,),
         root_finder=optx.Newton(rtol=1e-10, atol=1e-10),
@@ -186,11 +203,11 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
         t0=0.0,
         t1=scenario.duration,
         dt0=settings.dt0,
-        y0=initial_state(scenario, controller),
+        y0=y0,
         args=args,
         saveat=diffrax.SaveAt(ts=ts, t1=True),
         stepsize_controller=diffrax.PIDController(
-            rtol=settings.rtol, atol=settings.atol, dtmin=settings.dtmin, force_dtmin=False
+            rtol=settings.rtol, atol=settings.atol, dtmin=settings.dtmin, force_dtmin=False, norm=_physics_norm
         ),
         event=event,
         max_steps=settings.max_steps,

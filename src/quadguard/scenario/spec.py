@@ -277,8 +277,8 @@ class SolverSettings(eqx.Module):
     """
 
     solver: SolverName = eqx.field(static=True, default="Tsit5")
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-9)
+    rtol: float = eqx.field(static=True, default=1e-5)
+    atol: float = eqx.field(static=True, default=1e-7)
     dt0: float = eqx.field(static=True, default=1e-4)
     max_steps: int = eqx.field(static=True, default=1_000_000)
     dtmin: float = eqx.field(static=True, default=1e-12)
