@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -36,8 +37,10 @@ from quadguard.study.sweep.runner import (
     rerun,
     run_scenario,
     run_sweep,
+    series_run,
     simulate_run,
 )
+from quadguard.study.sweep.batch import SERIES_COLUMNS
 from quadguard.study.sweep.params import (
     SweepSpecError,
     check_unique,
@@ -226,12 +229,68 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
     result = simulate(run_scenario(prep, i), prep.controller)
     summ = metrics.summary(result)
     assert rows["status"][i] == result.status == "thrust_reversed"
-    assert rows["duration_s"][i] == pytest.approx(summ["duration_s"], rel=1e-6)
+    # the stop is the end of a solver step, whose boundaries round differently too: to 10 us
+    assert rows["duration_s"][i] == pytest.approx(summ["duration_s"], abs=1e-5)
     for key in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "min_d_a", "path_progress",
                 "final_tracking_error"):
         assert rows[key][i] == pytest.approx(summ[key], abs=1e-3), (i, key)
     # one compilation served every chunk of the in-process sweep
     assert len(outcome.compile_events) == 1 and outcome.n_chunks == 10
+    # the series each chunk keeps for the worst-runs figure are the run's own d_a(t) and
+    # Omega_a(t), on every 5th saved point and at the stop (the figure reads them instead
+    # of simulating the run again); runs.parquet leaves them out
+    assert not set(SERIES_COLUMNS) & set(rows)
+    chunks = pa.concat_tables([pq.read_table(f) for f in sorted((out / "chunks").glob("chunk-*.parquet"))]).sort_by("run")
+    series = {name: chunks.column(name) for name in SERIES_COLUMNS}
+    np_rows = {"run": np.asarray(rows["run"]), "status": np.asarray(rows["status"], dtype=object)}
+    for j in (0, i):
+        again = simulate(run_scenario(prep, j), prep.controller)
+        kept = series_run(series, np_rows, j, prep)
+        assert kept.status == again.status and kept.t[-1] == pytest.approx(again.t[-1], abs=1e-5)
+        on_grid = kept.t[:-1] if kept.status != "completed" else kept.t
+        idx = np.searchsorted(again.t, on_grid)
+        np.testing.assert_allclose(again.t[idx], on_grid, atol=1e-12)
+        for name in ("d_a", "Omega_a"):
+            np.testing.assert_allclose(kept.signals[name][: idx.size, 0], np.ravel(again.signals[name][idx]), atol=1e-3 if j == i else 1e-8)
+        assert np.all(np.diff(kept.t) > 0) and 0.04 <= np.median(np.diff(kept.t)) <= 0.06
+
+
+@pytest.mark.slow
+def test_a_small_sweep_end_to_end_keeps_each_runs_series(tmp_path):
+    """The default suite's sweep: four half-second runs in two chunks on two workers, one
+    of them thrown sideways at 20 m/s so that its thrust turns over. The report's figures
+    come from the series the chunks kept (no run is simulated again), and those series are
+    the runs' own: they end at the run's end, their safety margin ends at the row's final
+    one, and it never dips below the row's least one (they are every 5th saved point)."""
+    config = SweepConfig(
+        scenario_ref="paper", n=4, seed=3, duration=0.5,
+        vary=("attacker.p_a0[0]=uniform(0, 2)", "initial.v0[1]=choice(0, 20)"),
+    )
+    outcome = run_sweep(config, tmp_path, chunk_size=2, workers=2, figures=True)
+    rows = read_runs(tmp_path)
+    assert set(rows["status"]) == {"completed", "thrust_reversed"}
+    assert outcome.n_chunks == 2 and len(outcome.compile_events) == 1
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert sorted(report["figures"]) == ["margin_scatter.png", "min_safety_margin_hist.png", "worst_runs_d_a.png"]
+    assert (tmp_path / "worst_runs_d_a.png").stat().st_size > 10_000
+    assert not set(SERIES_COLUMNS) & set(rows)
+    assert not any(c.startswith("series_") for c in (tmp_path / "runs.csv").read_text().splitlines()[0].split(","))
+    chunks = pa.concat_tables([pq.read_table(f) for f in sorted((tmp_path / "chunks").glob("chunk-*.parquet"))]).sort_by("run")
+    series = {name: chunks.column(name) for name in SERIES_COLUMNS}
+    np_rows = {"run": np.asarray(rows["run"]), "status": np.asarray(rows["status"], dtype=object)}
+    prep = prepare(config)
+    for k, run in enumerate(rows["run"]):
+        kept = series_run(series, np_rows, run, prep)
+        margin = kept.signals["d_a"][:, 0] - kept.signals["Omega_a"][:, 0]
+        assert kept.status == rows["status"][k] and kept.t[0] == 0.0
+        assert kept.t[-1] == pytest.approx(rows["duration_s"][k], abs=1e-12)
+        assert margin[-1] == pytest.approx(rows["final_safety_margin"][k], abs=1e-9)
+        assert margin.min() >= rows["min_safety_margin"][k] - 1e-12
+        assert np.all(np.diff(kept.t) > 0) and kept.t.size >= 1 + int(rows["duration_s"][k] / 0.05 + 1e-9)
+    # a chunk written before the series existed reads as nulls there, and its runs have none
+    older = pa.concat_tables([chunks.drop_columns(list(SERIES_COLUMNS)).slice(0, 1), chunks.slice(1)], promote_options="default")
+    mixed = {name: older.column(name) for name in SERIES_COLUMNS}
+    assert series_run(mixed, np_rows, 0, prep) is None and series_run(mixed, np_rows, 1, prep) is not None
 
 
 @pytest.mark.slow

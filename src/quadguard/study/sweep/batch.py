@@ -56,6 +56,13 @@ METRICS = {
 }
 
 
+#: the series of :func:`reduce_solution` keep every 5th saved point (0.05 s on the default grid)
+SERIES_STRIDE = 5
+#: the columns of a chunk that hold each run's series (``series_d_a`` and
+#: ``series_Omega_a`` flattened time-major, one value per attacker); runs.parquet leaves them out
+SERIES_COLUMNS = ("series_t", "series_d_a", "series_Omega_a")
+
+
 def initial_margins(scenario: Scenario, controller: AbstractController) -> dict[str, jax.Array]:
     """The t = 0 constraint figures of :func:`quadguard.scenario.spec.feasibility`, and
     the controller's own barriers at t = 0 (``initial_barrier_margins``, the check
@@ -86,6 +93,8 @@ def point_metrics(scenario: Scenario, controller: AbstractController, t, y, meas
     out = {
         **{f"margin_{k}": S[f"margin_{k}"] for k in MARGIN_NAMES},
         "d_a": jnp.min(S["d_a"]),  # the nearest attacker's
+        "d_a_each": jnp.atleast_1d(S["d_a"]),  # every attacker's, for the series
+        "Omega_a_each": jnp.atleast_1d(S["Omega_a"]),
         "d_e": S["d_e"],
         "speed_error": jnp.abs(S["sdot"] - S["v_d"]),
         "F": S["F"],
@@ -170,6 +179,12 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
         "event_mask": jnp.stack([jnp.asarray(m) for m in raw.event_mask]),
         "t_final": raw.t_final,
     }
+    # every SERIES_STRIDE-th kept point and the end: the worst-runs figure's d_a(t) and
+    # Omega_a(t), so the report draws it without simulating those runs again
+    sidx = jnp.minimum(jnp.arange(n // SERIES_STRIDE + 2) * SERIES_STRIDE, last)
+    out["series_t"] = jnp.where(count > 0, ts_k[sidx], nan)
+    out["series_d_a"] = jnp.where(count > 0, S["d_a_each"][sidx], nan)
+    out["series_Omega_a"] = jnp.where(count > 0, S["Omega_a_each"][sidx], nan)
     if "u3" in S:
         out["min_u3"] = lowest(S["u3"])
     if "obstacle_clearance" in S:
@@ -208,4 +223,4 @@ def batched_metrics(fn, run_index: np.ndarray, values: list[np.ndarray]) -> dict
     return jax.tree_util.tree_map(np.asarray, out)
 
 
-__all__ = ["METRICS", "batched_metrics", "make_batch_fn", "initial_margins", "point_metrics", "reduce_solution", "run_metrics"]
+__all__ = ["METRICS", "SERIES_COLUMNS", "SERIES_STRIDE", "batched_metrics", "make_batch_fn", "initial_margins", "point_metrics", "reduce_solution", "run_metrics"]

@@ -266,7 +266,7 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     import jax
     import pyarrow as pa
 
-    from quadguard.study.sweep.batch import METRICS
+    from quadguard.study.sweep.batch import METRICS, SERIES_COLUMNS
     from quadguard.study.sweep.params import sample, value_columns
 
     prep = _prepared_from_payload(payload)
@@ -297,6 +297,9 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
             cols[f"min_obstacle_clearance_{j}"] = out["min_obstacle_clearance"][:, j]
     for name in ("num_steps", "num_accepted_steps", "num_rejected_steps"):
         cols[name] = np.asarray(cols[name], dtype=np.int64)
+    for name in SERIES_COLUMNS:  # one fixed-size list per run (time-major, attackers last)
+        flat = np.ascontiguousarray(out[name], dtype=np.float64).reshape(runs.size, -1)
+        cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), flat.shape[1])
     return {
         "chunk": c,
         "table": pa.table(cols),
@@ -523,7 +526,8 @@ def run_sweep(
             core, :func:`available_cores`). Each holds a chunk's memory, so an
             automatic chunk size divides ``memory`` among them. Results do not depend
             on it.
-        figures: write the figures (costs a full re-simulation of the worst runs).
+        figures: write the figures (the worst runs' from the series their chunks kept;
+            a store without them simulates those runs again).
         quiet: no progress bar.
         max_chunks: stop after computing this many chunks (for tests and for
             spreading a sweep over several sessions); the report is written only
@@ -629,10 +633,13 @@ def finalize(
     t0 = time.perf_counter()
     from quadguard import io
     from quadguard.plots.sweep import plot_margin_histogram, plot_margin_scatter, plot_worst_runs
+    from quadguard.study.sweep.batch import SERIES_COLUMNS
     from quadguard.study.sweep.report import aggregate, classify_rows, markdown
     from quadguard.study.sweep.store import write_csv, write_parquet
 
     table = store.read_all()
+    series = {name: table.column(name) for name in SERIES_COLUMNS if name in table.column_names}
+    table = table.drop_columns(list(series))
     write_parquet(store.root / "runs.parquet", table)
     write_csv(store.root / "runs.csv", table)
     rows = _numpy_rows(table)
@@ -643,7 +650,8 @@ def finalize(
         figs.append(plot_margin_histogram(rows, masks, store.root / "min_safety_margin_hist.png").name)
         worst = report["worst_runs"][:n_worst]
         if worst:
-            results = [(i, simulate_run(prep, i)) for i in worst]
+            # from the series the batch kept; a store written before it had them re-simulates
+            results = [(i, series_run(series, rows, i, prep) or simulate_run(prep, i)) for i in worst]
             figs.append(plot_worst_runs(results, store.root / "worst_runs_d_a.png").name)
         if report["most_influential_parameter"] is not None:
             figs.append(
@@ -671,6 +679,34 @@ def run_scenario(prep: Prepared, i: int):
         raise SweepError(f"run {i} does not exist; this sweep has runs 0 to {prep.config.n - 1}")
     values = sample(list(prep.specs), prep.config.seed, np.array([i]))
     return with_run_noise(apply_all(prep.scenario, list(prep.specs), [v[0] for v in values]), i)
+
+
+@dataclasses.dataclass(frozen=True)
+class SeriesRun:
+    """What the worst-runs figure reads of a run (``t``, ``signals["d_a"]``,
+    ``signals["Omega_a"]``, ``status``), from the series its chunk kept: the saved grid
+    at every :data:`~quadguard.study.sweep.batch.SERIES_STRIDE`-th point, up to and with
+    the end of the run."""
+
+    t: np.ndarray
+    signals: dict
+    status: str
+
+
+def series_run(series: dict, rows: dict, i: int, prep: Prepared) -> SeriesRun | None:
+    """Run ``i`` (a row of the sorted table) as a :class:`SeriesRun`; ``None`` where its
+    chunk kept no series (written before they existed)."""
+    from quadguard.study.sweep.batch import SERIES_COLUMNS
+
+    k = int(np.flatnonzero(rows["run"] == i)[0])
+    if len(series) < len(SERIES_COLUMNS) or not all(series[name][k].is_valid for name in SERIES_COLUMNS):
+        return None
+    t = np.asarray(series["series_t"][k].as_py(), dtype=float)
+    n_att = len(prep.scenario.attackers)
+    d_a = np.asarray(series["series_d_a"][k].as_py(), dtype=float).reshape(t.size, n_att)
+    Om = np.asarray(series["series_Omega_a"][k].as_py(), dtype=float).reshape(t.size, n_att)
+    keep = np.isfinite(t) & np.concatenate([[True], np.diff(t) > 0])  # the end point once
+    return SeriesRun(t=t[keep], signals={"d_a": d_a[keep], "Omega_a": Om[keep]}, status=str(rows["status"][k]))
 
 
 def simulate_run(prep: Prepared, i: int):

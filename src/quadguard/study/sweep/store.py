@@ -222,7 +222,9 @@ class Store:
 
     def read_all(self) -> pa.Table:
         tables = [pq.read_table(self.chunk_path(c)) for c in range(self.n_chunks)]
-        return pa.concat_tables(tables).sort_by("run")
+        # a store resumed across versions may hold chunks without the newer columns (the
+        # series): those read as nulls
+        return pa.concat_tables(tables, promote_options="default").sort_by("run")
 
     def update_manifest(self, **fields) -> None:
         self.manifest.update(fields)
