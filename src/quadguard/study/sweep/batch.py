@@ -129,12 +129,10 @@ def reduce_solution(scenario: Scenario, controller: AbstractController, raw) -> 
 
     # what the controller measured under sampled-data sensing (None: the true state),
     # aligned with ys; its last slot is the end state's
-    m_grid = jax.tree_util.tree_map(lambda x: x[:n], raw.measured)
-    m_end = jax.tree_util.tree_map(lambda x: x[-1], raw.measured)
-    fin_grid, P_grid = jax.lax.map(lambda tym: at(*tym), (raw.ts, raw.ys, m_grid))
-    fin_end, P_end = at(raw.t_final, raw.y_final, m_end)
-    finite = jnp.concatenate([fin_grid, fin_end[None]])
-    P = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), P_grid, P_end)
+    # the grid and the end state in one lax.map: one copy of the controller in the program
+    m_all = jax.tree_util.tree_map(lambda x: jnp.concatenate([x[:n], x[-1:]]), raw.measured)
+    ys_all = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), raw.ys, raw.y_final)
+    finite, P = jax.lax.map(lambda tym: at(*tym), (ts, ys_all, m_all))
     # kept points: the grid up to the end (+ the end state), cut at the first non-finite
     keep = keep0 & (jnp.cumsum(keep0 & ~finite) == 0)
     # move the kept points to the front, in order; the rest repeat the last kept one
