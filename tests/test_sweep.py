@@ -39,6 +39,7 @@ from quadguard.study.sweep.runner import (
     run_sweep,
     series_run,
     simulate_run,
+    split_series,
 )
 from quadguard.study.sweep.batch import SERIES_COLUMNS
 from quadguard.study.sweep.params import (
@@ -67,6 +68,16 @@ for _v in VARY:
 
 def read_runs(folder: Path) -> dict:
     return pq.read_table(Path(folder) / "runs.parquet").to_pydict()
+
+
+def stored_series(folder: Path):
+    """A finished sweep's chunks as one sorted table, their series columns, and the run
+    and status columns :func:`series_run` reads with them."""
+    chunks = pa.concat_tables([pq.read_table(f) for f in sorted((Path(folder) / "chunks").glob("chunk-*.parquet"))])
+    chunks = chunks.sort_by("run")
+    rest, series = split_series(chunks)
+    rows = {"run": rest.column("run").to_numpy(), "status": np.asarray(rest.column("status").to_pylist(), dtype=object)}
+    return chunks, series, rows
 
 
 @pytest.fixture(scope="module")
@@ -240,12 +251,10 @@ def test_batched_runs_equal_the_same_runs_one_at_a_time(reference):
     # Omega_a(t), on every 5th saved point and at the stop (the figure reads them instead
     # of simulating the run again); runs.parquet leaves them out
     assert not set(SERIES_COLUMNS) & set(rows)
-    chunks = pa.concat_tables([pq.read_table(f) for f in sorted((out / "chunks").glob("chunk-*.parquet"))]).sort_by("run")
-    series = {name: chunks.column(name) for name in SERIES_COLUMNS}
-    np_rows = {"run": np.asarray(rows["run"]), "status": np.asarray(rows["status"], dtype=object)}
+    chunks, series, np_rows = stored_series(out)
     for j in (0, i):
         again = simulate(run_scenario(prep, j), prep.controller)
-        kept = series_run(series, np_rows, j, prep)
+        kept = series_run(series, np_rows, j)
         assert kept.status == again.status and kept.t[-1] == pytest.approx(again.t[-1], abs=1e-5)
         on_grid = kept.t[:-1] if kept.status != "completed" else kept.t
         idx = np.searchsorted(again.t, on_grid)
@@ -275,12 +284,9 @@ def test_a_small_sweep_end_to_end_keeps_each_runs_series(tmp_path):
     assert (tmp_path / "worst_runs_d_a.png").stat().st_size > 10_000
     assert not set(SERIES_COLUMNS) & set(rows)
     assert not any(c.startswith("series_") for c in (tmp_path / "runs.csv").read_text().splitlines()[0].split(","))
-    chunks = pa.concat_tables([pq.read_table(f) for f in sorted((tmp_path / "chunks").glob("chunk-*.parquet"))]).sort_by("run")
-    series = {name: chunks.column(name) for name in SERIES_COLUMNS}
-    np_rows = {"run": np.asarray(rows["run"]), "status": np.asarray(rows["status"], dtype=object)}
-    prep = prepare(config)
+    chunks, series, np_rows = stored_series(tmp_path)
     for k, run in enumerate(rows["run"]):
-        kept = series_run(series, np_rows, run, prep)
+        kept = series_run(series, np_rows, run)
         margin = kept.signals["d_a"][:, 0] - kept.signals["Omega_a"][:, 0]
         assert kept.status == rows["status"][k] and kept.t[0] == 0.0
         assert kept.t[-1] == pytest.approx(rows["duration_s"][k], abs=1e-12)
@@ -289,8 +295,8 @@ def test_a_small_sweep_end_to_end_keeps_each_runs_series(tmp_path):
         assert np.all(np.diff(kept.t) > 0) and kept.t.size >= 1 + int(rows["duration_s"][k] / 0.05 + 1e-9)
     # a chunk written before the series existed reads as nulls there, and its runs have none
     older = pa.concat_tables([chunks.drop_columns(list(SERIES_COLUMNS)).slice(0, 1), chunks.slice(1)], promote_options="default")
-    mixed = {name: older.column(name) for name in SERIES_COLUMNS}
-    assert series_run(mixed, np_rows, 0, prep) is None and series_run(mixed, np_rows, 1, prep) is not None
+    mixed = split_series(older)[1]
+    assert series_run(mixed, np_rows, 0) is None and series_run(mixed, np_rows, 1) is not None
 
 
 @pytest.mark.slow

@@ -192,7 +192,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     conds = tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,) if stops else ()
     y0 = initial_state(scenario, controller)
     if stops:
-        y0 = dataclasses.replace(y0, reversal=jnp.zeros((), dtype=jnp.result_type(float)))
+        y0 = dataclasses.replace(y0, reversal=jnp.zeros(()))
     event = diffrax.Event(
         cond_fn=conds + (nonfinite,),
         root_finder=optx.Newton(rtol=1e-10, atol=1e-10),

@@ -633,13 +633,10 @@ def finalize(
     t0 = time.perf_counter()
     from quadguard import io
     from quadguard.plots.sweep import plot_margin_histogram, plot_margin_scatter, plot_worst_runs
-    from quadguard.study.sweep.batch import SERIES_COLUMNS
     from quadguard.study.sweep.report import aggregate, classify_rows, markdown
     from quadguard.study.sweep.store import write_csv, write_parquet
 
-    table = store.read_all()
-    series = {name: table.column(name) for name in SERIES_COLUMNS if name in table.column_names}
-    table = table.drop_columns(list(series))
+    table, series = split_series(store.read_all())
     write_parquet(store.root / "runs.parquet", table)
     write_csv(store.root / "runs.csv", table)
     rows = _numpy_rows(table)
@@ -651,7 +648,7 @@ def finalize(
         worst = report["worst_runs"][:n_worst]
         if worst:
             # from the series the batch kept; a store written before it had them re-simulates
-            results = [(i, series_run(series, rows, i, prep) or simulate_run(prep, i)) for i in worst]
+            results = [(i, series_run(series, rows, i) or simulate_run(prep, i)) for i in worst]
             figs.append(plot_worst_runs(results, store.root / "worst_runs_d_a.png").name)
         if report["most_influential_parameter"] is not None:
             figs.append(
@@ -693,18 +690,27 @@ class SeriesRun:
     status: str
 
 
-def series_run(series: dict, rows: dict, i: int, prep: Prepared) -> SeriesRun | None:
-    """Run ``i`` (a row of the sorted table) as a :class:`SeriesRun`; ``None`` where its
-    chunk kept no series (written before they existed)."""
+def split_series(table):
+    """A chunk table's ``(table without the series columns, {name: column})``; the second
+    is empty for chunks written before the series existed."""
+    from quadguard.study.sweep.batch import SERIES_COLUMNS
+
+    series = {name: table.column(name) for name in SERIES_COLUMNS if name in table.column_names}
+    return table.drop_columns(list(series)), series
+
+
+def series_run(series: dict, rows: dict, i: int) -> SeriesRun | None:
+    """Run ``i`` as a :class:`SeriesRun`, from :func:`split_series`'s columns and the
+    ``run`` and ``status`` columns of the same sorted table; ``None`` where its chunk kept
+    no series (written before they existed)."""
     from quadguard.study.sweep.batch import SERIES_COLUMNS
 
     k = int(np.flatnonzero(rows["run"] == i)[0])
     if len(series) < len(SERIES_COLUMNS) or not all(series[name][k].is_valid for name in SERIES_COLUMNS):
         return None
     t = np.asarray(series["series_t"][k].as_py(), dtype=float)
-    n_att = len(prep.scenario.attackers)
-    d_a = np.asarray(series["series_d_a"][k].as_py(), dtype=float).reshape(t.size, n_att)
-    Om = np.asarray(series["series_Omega_a"][k].as_py(), dtype=float).reshape(t.size, n_att)
+    # time-major, one value per attacker
+    d_a, Om = (np.asarray(series[name][k].as_py(), dtype=float).reshape(t.size, -1) for name in ("series_d_a", "series_Omega_a"))
     keep = np.isfinite(t) & np.concatenate([[True], np.diff(t) > 0])  # the end point once
     return SeriesRun(t=t[keep], signals={"d_a": d_a[keep], "Omega_a": Om[keep]}, status=str(rows["status"][k]))
 
