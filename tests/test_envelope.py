@@ -41,6 +41,7 @@ def test_each_cell_is_a_sweep_with_its_values_fixed(tmp_path, capsys):
     assert rc == 0
     env = json.loads((out / "envelope.json").read_text())
     assert [c["values"] for c in env["cells"]] == [[0.0], [0.01]]
+    assert env["compilations"] == 1  # the cells differ only in a drawn value: one program serves both
     for c in env["cells"]:
         cell = out / "cells" / "_".join(map(str, c["index"]))
         report = json.loads((cell / "report.json").read_text())

@@ -510,7 +510,9 @@ def test_step_budget_is_part_of_the_identity_and_checked(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_run_past_its_step_budget_stops_and_says_so():
-    prep = prepare(dataclasses.replace(CONFIG, duration=0.5, max_steps=5))
+    # the budget is the solver's, whatever the law: the potential-field baseline's loop
+    # compiles in a fraction of the composite barrier's
+    prep = prepare(dataclasses.replace(CONFIG, duration=0.5, max_steps=5, controller="potential_field"))
     result = simulate_run(prep, 0)
     assert result.status == "max_steps_reached" and 0.0 < result.t[-1] < 0.5
     assert result.num_steps == 5

@@ -109,6 +109,7 @@ def run_envelope(
         prepare(cfg)
     t0 = time.perf_counter()
     rates: dict[tuple[int, ...], dict] = {}
+    compilations = 0  # cells along drawn parameters share one program (Prepared.program_key)
     for k, idx in enumerate(cells):
         label = ", ".join(f"{p} = {v[i]:g}" for (p, v), i in zip(axes, idx))
         if progress:
@@ -116,6 +117,7 @@ def run_envelope(
         folder = out / "cells" / "_".join(str(i) for i in idx)
         outcome = run_sweep(configs[idx], folder, memory=memory, figures=False, quiet=True)
         rates[idx] = {o: outcome.report["rates"][o] for o in OUTCOMES}
+        compilations += len(outcome.compile_events)
     env = {
         "scenario": scenario_ref,
         "controller": controller,
@@ -128,6 +130,7 @@ def run_envelope(
         "cells": [{"index": list(idx), "values": [axes[a][1][i] for a, i in enumerate(idx)], **rates[idx]} for idx in cells],
         "first_observed": first_observed(axes, rates),
         "wall_s": time.perf_counter() - t0,
+        "compilations": compilations,
     }
     io.write_json(out / "envelope.json", env)
     io.atomic_write_text(out / "envelope.md", markdown(env))

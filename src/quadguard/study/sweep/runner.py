@@ -132,6 +132,16 @@ class Prepared:
         ) | ({"max_steps": self.config.max_steps} if self.config.max_steps is not None else {})
 
     @property
+    def program_key(self) -> str:
+        """What the batch program depends on: the identity less the draws. ``n``, ``seed``
+        and each spec's distribution enter only the host-side :func:`sample`; the program
+        reads a spec's path, scaling and shape. So sweeps that differ only in their draws,
+        such as the cells of an envelope along a drawn parameter, share one program."""
+        key = {k: v for k, v in self.identity.items() if k not in ("n", "seed", "vary")}
+        key["vary"] = [[s.path, s.scale, list(s.shape)] for s in self.specs]
+        return json.dumps(key, sort_keys=True)
+
+    @property
     def identity_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.identity, sort_keys=True).encode()).hexdigest()
 
@@ -190,7 +200,7 @@ def prepare(config: SweepConfig, scenario_text: str | None = None) -> Prepared:
 def _prepared_from_payload(payload: str) -> Prepared:
     # Per-process cache keyed by the (hashable) JSON payload: a Dask worker process
     # rebuilds the scenario once per sweep, not once per chunk. This and
-    # _compiled_chunk are the module's only state, a memo of pure functions.
+    # _program_slot are the module's only state, a memo of pure functions.
     data = json.loads(payload)
     cfg = dict(data["config"])
     cfg["vary"] = tuple(cfg["vary"])
@@ -204,19 +214,34 @@ def _prepared_from_payload(payload: str) -> Prepared:
 
 
 @functools.lru_cache(maxsize=4)
+def _program_slot(program_key: str, chunk_size: int) -> list:
+    """The memo of compiled batch programs, one per :attr:`Prepared.program_key` and
+    chunk size: a list that holds ``(compiled, compile_s)`` once compiled."""
+    return []
+
+
 def _compiled_chunk(payload: str, chunk_size: int):
-    """The compiled batch program of one sweep and chunk size, compiled once per
-    process (see :func:`_prepared_from_payload` on the cache)."""
+    """The compiled batch program of one sweep and chunk size, compiled once per process
+    (see :func:`_prepared_from_payload` on the cache) and shared by every sweep of the
+    same program (:attr:`Prepared.program_key`).
+
+    Returns:
+        ``(compiled, compile_s, compiled_now)``: ``compiled_now`` is whether this call compiled it.
+    """
     from quadguard.study.sweep.batch import make_batch_fn
     from quadguard.study.sweep.params import sample
 
     prep = _prepared_from_payload(payload)
+    slot = _program_slot(prep.program_key, chunk_size)
+    if slot:
+        return (*slot[0], False)
     fn = make_batch_fn(prep.scenario, prep.controller, prep.specs)
     index = np.zeros(chunk_size, dtype=np.int64)
     values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, index)]
     t0 = time.perf_counter()
     compiled = fn.lower(index, values).compile()
-    return compiled, time.perf_counter() - t0
+    slot.append((compiled, time.perf_counter() - t0))
+    return (*slot[0], True)
 
 
 def chunk_runs(c: int, chunk_size: int, n: int) -> np.ndarray:
@@ -270,9 +295,7 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     from quadguard.study.sweep.params import sample, value_columns
 
     prep = _prepared_from_payload(payload)
-    hits = _compiled_chunk.cache_info().hits
-    compiled, compile_s = _compiled_chunk(payload, chunk_size)
-    compiled_now = _compiled_chunk.cache_info().hits == hits
+    compiled, compile_s, compiled_now = _compiled_chunk(payload, chunk_size)
     runs = chunk_runs(c, chunk_size, prep.config.n)
     if runs.size == 0:
         raise SweepError(f"chunk {c} is past the end of a {prep.config.n}-run sweep")
@@ -451,9 +474,7 @@ def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: in
         return
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
-    hits = _compiled_chunk.cache_info().hits
-    _, compile_s = _compiled_chunk(payload, chunk_size)  # alone, before the threads
-    compiled_here = _compiled_chunk.cache_info().hits == hits
+    _, compile_s, compiled_here = _compiled_chunk(payload, chunk_size)  # alone, before the threads
     pending = iter(chunks)
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="quadguard-chunk") as pool:
 
