@@ -24,8 +24,8 @@ docs/numerics.md, "Why rtol 1e-5"; never loosened here for speed):
 * ``paper_run_steps`` - the solver steps of the 20-s paper run (the controller's cost,
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
-  paper's full 20-s horizon in a fresh process, with its violation rates, in chunks of 64
-  with a step budget of 3,000 per run (``T20_OPTIONS``), one chunk per core at once
+  paper's full 20-s horizon in a fresh process, with its violation rates, in the sweep's
+  automatic chunks with a step budget of 3,000 per run (``T20_OPTIONS``), one chunk per core at once
   (the sweep's default ``--workers``).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
@@ -276,11 +276,12 @@ def bench_sweep(horizon: float, batches: list[int], seed: int = 0, rate_hz: floa
     return out
 
 
-#: the 20-s sweep's execution options: chunks of 64 and a step budget of 3,000 per run (3.9 times the
-#: paper run's 766; 6,000 against 1,612 until the tolerances of the twenty-third session). Without
-#: them one chunk of 553 runs had not finished after 17 min: a chunk runs as long as its slowest run
-#: (docs/sweeps.md, "Execution")
-T20_OPTIONS = ("--chunk-size", "64", "--max-steps", "3000")
+#: the 20-s sweep's execution options: a step budget of 3,000 per run (3.9 times the paper run's
+#: 766; 6,000 against 1,612 until the tolerances of the twenty-third session), in the sweep's
+#: automatic chunks (16 runs on the CPU since the twenty-fourth session; chunks of 64 until then,
+#: and without either one chunk of 553 runs had not finished after 17 min: a chunk runs as long
+#: as its slowest run, docs/sweeps.md, "Chunk size")
+T20_OPTIONS = ("--max-steps", "3000")
 
 
 def bench_sweep_cli(

@@ -29,6 +29,7 @@ from quadguard import metrics, scenarios
 from quadguard.errors import QuadguardError
 from quadguard.simulate import simulate
 from quadguard.study.sweep.runner import (
+    LOCKSTEP_CHUNK,
     SweepConfig,
     SweepError,
     chunk_size_for,
@@ -184,9 +185,14 @@ def test_memory_budget_sets_the_chunk_size():
     assert parse_memory("512") == 512_000_000
     with pytest.raises(SweepError, match="cannot read --memory"):
         parse_memory("lots")
-    prep = prepare(SweepConfig(scenario_ref="paper", n=5000, vary=VARY))
+    # a sampled-data sweep: the memory alone sets it, up to 1024
+    prep = prepare(SweepConfig(scenario_ref="paper", n=5000, vary=VARY, rate_hz=200.0))
     small, big = chunk_size_for(prep, parse_memory("100MB")), chunk_size_for(prep, parse_memory("8GB"))
     assert 1 <= small < big <= 1024
+    # an adaptive-step one on the CPU: at most LOCKSTEP_CHUNK, since its lanes step in lockstep
+    prep = prepare(SweepConfig(scenario_ref="paper", n=5000, vary=VARY))
+    assert chunk_size_for(prep, parse_memory("8GB")) == LOCKSTEP_CHUNK == 16
+    assert 1 <= chunk_size_for(prep, parse_memory("20MB")) < LOCKSTEP_CHUNK
     assert chunk_size_for(prepare(SweepConfig(scenario_ref="paper", n=3)), parse_memory("8GB")) == 3
 
 

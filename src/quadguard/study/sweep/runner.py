@@ -41,6 +41,12 @@ from quadguard.errors import QuadguardError
 DEFAULT_MEMORY = "2GB"
 #: the largest chunk the memory budget may choose (larger batches gain little on CPU)
 MAX_AUTO_CHUNK = 1024
+#: the largest automatic chunk of an adaptive-step sweep on the CPU. Its runs step in
+#: lockstep, so a chunk costs as many steps as its slowest run, and past 8-16 lanes a wider
+#: batch saves little per lane on the CPU. Measured on the 2-core machine (docs/sweeps.md,
+#: "Chunk size"): 128 of make bench's 20-s paper runs computed in 26.0 s in chunks of 16,
+#: 26.7 s in chunks of 8 and 37.5 s in chunks of 64
+LOCKSTEP_CHUNK = 16
 FORMAT_VERSION = 1
 
 
@@ -366,9 +372,14 @@ def bytes_per_run(prep: Prepared) -> int:
 
 
 def chunk_size_for(prep: Prepared, memory: int) -> int:
-    """The chunk size a memory budget allows (at least 1, at most
-    ``MAX_AUTO_CHUNK`` and ``n``)."""
-    return int(max(1, min(MAX_AUTO_CHUNK, prep.config.n, memory // bytes_per_run(prep))))
+    """The chunk size a memory budget allows: at least 1, at most ``n`` and
+    ``MAX_AUTO_CHUNK``, and at most ``LOCKSTEP_CHUNK`` for an adaptive-step sweep on the
+    CPU (a sampled-data sweep steps at a fixed rate, so its lanes have no lockstep to lose)."""
+    import jax
+
+    adaptive = prep.scenario.control.rate_hz is None
+    cap = LOCKSTEP_CHUNK if adaptive and jax.default_backend() == "cpu" else MAX_AUTO_CHUNK
+    return int(max(1, min(cap, prep.config.n, memory // bytes_per_run(prep))))
 
 
 # --- running ---------------------------------------------------------------------------
@@ -940,6 +951,7 @@ __all__ = [
     "SweepOutcome",
     "add_parser",
     "bytes_per_run",
+    "LOCKSTEP_CHUNK",
     "chunk_size_for",
     "compute_chunk",
     "config_from_args",
