@@ -478,9 +478,12 @@ def main(argv=None) -> int:
         checks[key] = {"value": value, "target": f"{op} {limit}", "met": value <= limit if op == "<=" else value < limit}
     result["targets"] = checks
     result["smoke"] = bool(args.smoke)
+    from quadguard.scenario.spec import SolverSettings
+
+    solver = SolverSettings()  # the notes name the settings the figures were measured at, not a copy of them
     result["notes"] = [
-        "solver settings: the defaults (Tsit5, rtol 1e-7, atol 1e-9); tests/test_closed_loop.py checks them "
-        "against a 100x tighter run",
+        f"solver settings: the defaults ({solver.solver}, rtol {solver.rtol:g}, atol {solver.atol:g}); "
+        "tests/test_closed_loop.py checks them against a 100x tighter run",
         f"sweep_runs_per_s and sweep_1000_wall_s use a {args.sweep_horizon:g}-s horizon of the paper scenario, "
         "not its 20 s; the full-horizon figure is details.sweep_full_horizon (measured at a small batch; its "
         "1000-run time is an extrapolation, labelled so)",
