@@ -945,13 +945,13 @@ def add_parser(subparsers) -> None:
 
 __all__ = [
     "DEFAULT_MEMORY",
+    "LOCKSTEP_CHUNK",
     "Prepared",
     "SweepConfig",
     "SweepError",
     "SweepOutcome",
     "add_parser",
     "bytes_per_run",
-    "LOCKSTEP_CHUNK",
     "chunk_size_for",
     "compute_chunk",
     "config_from_args",
