@@ -62,7 +62,7 @@ Variants (docs/deviations.md argues each):
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, Literal, NamedTuple
+from typing import ClassVar, Literal, NamedTuple, get_args
 
 import equinox as eqx
 import jax
@@ -147,6 +147,20 @@ class StabilisingFunction(NamedTuple):
     slack: Scalar  # D7: how far the tracking row is given up to safety (m/s); 0 otherwise
 
 
+#: the choices of CompositeBarrier's switches, spelled once: the fields' types and their checks
+AttackerVelocity = Literal["rbf", "observer"]
+Step1 = Literal["composite", "rows"]
+TubeBound = Literal["growth", "cbf"]
+Preference = Literal["squared", "eta", "blend"]
+
+
+def _check_one_of(field: str, value, choices) -> None:
+    allowed = get_args(choices)
+    if value not in allowed:
+        names = ", ".join(repr(a) for a in allowed[:-1]) + f" or {allowed[-1]!r}"
+        raise ValueError(f"CompositeBarrier.{field} must be {names}; got {value!r}")
+
+
 class CompositeBarrier(AbstractController):
     """The composite-barrier controller M_1.
 
@@ -210,14 +224,14 @@ class CompositeBarrier(AbstractController):
     regularisation: float = eqx.field(static=True, default=1.0)
     feedforward: bool = eqx.field(static=True, default=True)
     barrier_weight: float | None = eqx.field(static=True, default=None)
-    attacker_velocity: Literal["rbf", "observer"] = eqx.field(static=True, default="observer")
-    step1: Literal["composite", "rows"] = eqx.field(static=True, default="rows")
+    attacker_velocity: AttackerVelocity = eqx.field(static=True, default="observer")
+    step1: Step1 = eqx.field(static=True, default="rows")
     growth: tuple[float, float] = eqx.field(static=True, default=(1.0, 1.0))
     ceiling: tuple[float, float] = eqx.field(static=True, default=(10.0, 4.0))
     tracking_softness: float = eqx.field(static=True, default=1.0)
     tracking_cap: float | None = eqx.field(static=True, default=None)
-    tube_bound: Literal["growth", "cbf"] = eqx.field(static=True, default="growth")
-    preference: Literal["squared", "eta", "blend"] = eqx.field(static=True, default="squared")
+    tube_bound: TubeBound = eqx.field(static=True, default="growth")
+    preference: Preference = eqx.field(static=True, default="squared")
     yield_path_speed: bool = eqx.field(static=True, default=False)
     attacker_authority: float = eqx.field(static=True, default=1.0)
     observer: AttackerObserver = AttackerObserver()
@@ -229,20 +243,16 @@ class CompositeBarrier(AbstractController):
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
 
     def __check_init__(self):
-        if self.preference not in ("squared", "eta", "blend"):
-            raise ValueError(f"CompositeBarrier.preference must be 'squared', 'eta' or 'blend'; got {self.preference!r}")
+        _check_one_of("attacker_velocity", self.attacker_velocity, AttackerVelocity)
+        _check_one_of("step1", self.step1, Step1)
+        _check_one_of("tube_bound", self.tube_bound, TubeBound)
+        _check_one_of("preference", self.preference, Preference)
         if self.preference != "squared" and self.step1 != "rows":
             raise ValueError(
                 f"CompositeBarrier.preference={self.preference!r} (D14, D14b) is D7's tracking preference: it needs step1='rows'"
             )
-        if self.tube_bound not in ("growth", "cbf"):
-            raise ValueError(f"CompositeBarrier.tube_bound must be 'growth' or 'cbf'; got {self.tube_bound!r}")
         if self.tracking_cap is not None and not self.tracking_cap > 0:
             raise ValueError(f"CompositeBarrier.tracking_cap must be positive or None; got {self.tracking_cap!r}")
-        if self.attacker_velocity not in ("rbf", "observer"):
-            raise ValueError(
-                f"CompositeBarrier.attacker_velocity must be 'rbf' or 'observer'; got {self.attacker_velocity!r}"
-            )
         if self.lookahead is not None and (self.step1 != "rows" or self.attacker_velocity != "observer"):
             raise ValueError(
                 "CompositeBarrier.lookahead (D9) needs step1='rows' and attacker_velocity='observer' "
