@@ -45,7 +45,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, PyTree
 
 from quadguard.control.barrier import geometry, margins, safety_margins
-from quadguard.control.base import AbstractController, first_output
+from quadguard.control.base import AbstractController, first_output, law
 from quadguard.model.rigid_body import PlantState, plant_vector_field
 from quadguard.scenario.spec import Scenario, attacker_velocities, check_control, check_feasible
 
@@ -81,7 +81,7 @@ def all_finite(y) -> Array:
 def closed_loop_vector_field(t: Scalar, y: ClosedLoopState, args) -> ClosedLoopState:
     """d/dt of the closed loop: eqs (1)-(3) under the controller, and p_a' = v_a(Z_a)."""
     scenario, controller = args
-    out = controller(t, y.plant, y.p_a, y.controller, scenario.knowledge)
+    out = law(controller, t, y.plant, y.p_a, y.controller, scenario.knowledge)
     plant = scenario.plant
     F, tau, rotors_dot = plant.deliver(out.F, out.tau, y.rotors)
     plant_dot = plant_vector_field(y.plant, F, tau, plant.m, plant.g, plant.J, plant.N1(t), plant.N2(t))
@@ -110,9 +110,19 @@ def initial_state(scenario: Scenario, controller: AbstractController) -> ClosedL
 
 
 def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractController) -> dict:
-    s = controller_path_parameter(y.controller)
-    geo = geometry(scenario.mission, s, y.plant.p, y.p_a)
-    return margins(geo, scenario.mission.eps)
+    return _margins_at(scenario.mission, controller_path_parameter(y.controller), y.plant.p, y.p_a)
+
+
+@eqx.filter_jit
+def _margins_at(mission, s: Scalar, p, p_a) -> dict:
+    """The margins of :func:`~quadguard.control.barrier.margins` at one state. Jitted, as
+    :func:`~quadguard.control.base.law` is: the events call it once per margin, in each
+    step and in the root find, and JAX traces it once."""
+    return margins(geometry(mission, s, p, p_a), mission.eps)
+
+
+def _least_margin(marg: dict) -> Scalar:
+    return jnp.min(jnp.stack([marg[name] for name in MARGIN_NAMES]))
 
 
 def controller_path_parameter(state: PyTree) -> Scalar:
@@ -169,11 +179,11 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     ts = jnp.asarray(scenario.save_times)
     args = (scenario, controller)
 
-    def make_cond(name):
-        def cond(t, y, args, **kwargs):
-            return _margins_of(y, scenario, controller)[name]
-
-        return cond
+    def least_margin(t, y, args, **kwargs):
+        # one real-valued event for the four margins: the least of them reaches 0 where
+        # the first one does, and the root find linearises one function, not four (a
+        # fifth of the program's trace). Which margin it was is read at the event's state
+        return _least_margin(_margins_of(y, scenario, controller))
 
     def thrust_reversed(t, y, args, **kwargs):
         # u_3 > 0 is the domain of the attitude extraction (57)-(59). A boolean event at the
@@ -189,7 +199,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
         return ~all_finite(y)
 
     stops = controller.terminates_on_violation
-    conds = tuple(make_cond(name) for name in MARGIN_NAMES) + (thrust_reversed,) if stops else ()
+    conds = (least_margin, thrust_reversed) if stops else ()
     y0 = initial_state(scenario, controller)
     if stops:
         y0 = dataclasses.replace(y0, reversal=jnp.zeros(()))
@@ -222,8 +232,14 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     # the slot after the last saved time (where diffrax writes the event time)
     last = jnp.max(jnp.where(jnp.isfinite(sol.ts), jnp.arange(n + 1), -1))
     y_final = jax.tree_util.tree_map(lambda x: x[last], sol.ys)
-    mask = tuple(sol.event_mask) if sol.event_mask is not None else ()
-    if not controller.terminates_on_violation:
+    mask = tuple(sol.event_mask)
+    if stops:
+        # the margin event, as one flag per margin: the least margin at the event's state
+        # is the one that reached 0
+        at_event = _margins_of(y_final, scenario, controller)
+        which = jnp.argmin(jnp.stack([at_event[name] for name in MARGIN_NAMES]))
+        mask = tuple(mask[0] & (which == i) for i in range(len(MARGIN_NAMES))) + mask[1:]
+    else:
         mask = (jnp.array(False),) * (len(MARGIN_NAMES) + 1) + mask
     return RawSolution(
         ts=sol.ts[:n],
@@ -266,7 +282,7 @@ def control_sample(scenario: Scenario, controller: AbstractController, k, y: Clo
         seen_plant, seen_p_a = y.plant, y.p_a
     else:
         line, seen_plant, seen_p_a = sensing.observe(line, k, y.plant, y.p_a)
-    out = controller(k * T, seen_plant, seen_p_a, y.controller, scenario.knowledge)
+    out = law(controller, k * T, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     flags = _event_flags(scenario, controller, y, out.u[2])
     state_dot = controller.state_dot_given(y.controller, out, scenario.knowledge, scenario.plant.allocated)
     ctrl = jax.tree_util.tree_map(lambda x, dx: x + T * dx, y.controller, state_dot)
@@ -388,7 +404,7 @@ def outputs(
     (sampled-data control with sensing); its outputs are then computed from that, the
     geometry and margins from the true state."""
     seen_plant, seen_p_a = (y.plant, y.p_a) if measured is None else measured
-    out = controller(t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
+    out = law(controller, t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
     rotors = scenario.plant.rotors

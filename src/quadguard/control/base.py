@@ -151,12 +151,25 @@ def initial_plant(scenario: Scenario) -> PlantState:
 
 
 @eqx.filter_jit
+def law(
+    controller: AbstractController, t: Scalar, plant: PlantState, p_a: Float[Array, "N 3"], state: PyTree,
+    knowledge: Knowledge,
+) -> ControlOutput:
+    """``controller(t, plant, p_a, state, knowledge)``, jitted. The closed loop calls the
+    law once per stage of its solver and once more at t = 0: through this one jitted
+    function JAX traces it once per program and reuses that trace at every other call
+    with the same shapes (a third of a paper run's trace time). XLA inlines the calls
+    before it optimises, so the arithmetic is the same to the bit."""
+    return controller(t, plant, p_a, state, knowledge)
+
+
+@eqx.filter_jit
 def first_output(controller: AbstractController, scenario: Scenario, state: PyTree) -> ControlOutput:
     """The law at t = 0 on the initial plant and attacker (the command filter's start, the
     rotors' trim). Jitted: outside a trace (a controller's init called on its own), JAX
     would run the law's few thousand operations one by one, about 30 s on the first call
     of a process."""
-    return controller(jnp.asarray(0.0), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge)
+    return law(controller, jnp.zeros(()), initial_plant(scenario), scenario.p_a0, state, scenario.knowledge)
 
 
 def start_command_filter(controller: AbstractController, scenario: Scenario, state: PyTree) -> PyTree:
