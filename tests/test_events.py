@@ -6,9 +6,8 @@ read at the event's state. These tests fly a law that ignores the constraints, s
 crossing is the geometry's alone: the vehicle hovers where it starts while its path
 parameter runs on, and the path point leaves it."""
 
-from typing import ClassVar
-
 import dataclasses
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp

@@ -117,13 +117,14 @@ def _margins_of(y: ClosedLoopState, scenario: Scenario, controller: AbstractCont
 @eqx.filter_jit
 def _margins_at(mission, s: Scalar, p, p_a) -> dict:
     """The margins of :func:`~quadguard.control.barrier.margins` at one state. Jitted, as
-    :func:`~quadguard.control.base.law` is: the events call it once per margin, in each
-    step and in the root find, and JAX traces it once."""
+    :func:`~quadguard.control.base.law` is: the events call it at each step's end, in the
+    root find and at the event's state, and JAX traces it once."""
     return margins(geometry(mission, s, p, p_a), mission.eps)
 
 
-def _least_margin(marg: dict) -> Scalar:
-    return jnp.min(jnp.stack([marg[name] for name in MARGIN_NAMES]))
+def _margin_vector(marg: dict) -> Array:
+    """The margins of ``marg`` as one array, in the order of MARGIN_NAMES."""
+    return jnp.stack([marg[name] for name in MARGIN_NAMES])
 
 
 def controller_path_parameter(state: PyTree) -> Scalar:
@@ -182,9 +183,9 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
 
     def least_margin(t, y, args, **kwargs):
         # one real-valued event for the four margins: the least of them reaches 0 where
-        # the first one does, and the root find linearises one function, not four (a
-        # fifth of the program's trace). Which margin it was is read at the event's state
-        return _least_margin(_margins_of(y, scenario, controller))
+        # the first one does, and the root find linearises one function, not four. Which
+        # margin it was is read at the event's state
+        return jnp.min(_margin_vector(_margins_of(y, scenario, controller)))
 
     def thrust_reversed(t, y, args, **kwargs):
         # u_3 > 0 is the domain of the attitude extraction (57)-(59). A boolean event at the
@@ -250,8 +251,7 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     if stops:
         # the margin event, as one flag per margin: the least margin at the event's state
         # is the one that reached 0
-        at_event = _margins_of(y_final, scenario, controller)
-        which = jnp.argmin(jnp.stack([at_event[name] for name in MARGIN_NAMES]))
+        which = jnp.argmin(_margin_vector(_margins_of(y_final, scenario, controller)))
         mask = tuple(mask[0] & (which == i) for i in range(len(MARGIN_NAMES))) + mask[1:]
     else:
         mask = (jnp.array(False),) * (len(MARGIN_NAMES) + 1) + mask
@@ -275,7 +275,7 @@ def _event_flags(scenario: Scenario, controller: AbstractController, y: ClosedLo
     nonfinite = ~all_finite(y)
     if controller.terminates_on_violation:
         marg = _margins_of(y, scenario, controller)
-        flags = [marg[name] <= 0.0 for name in MARGIN_NAMES] + [u3 <= 0.0]
+        flags = list(_margin_vector(marg) <= 0.0) + [u3 <= 0.0]
     else:
         flags = [jnp.array(False)] * (len(MARGIN_NAMES) + 1)
     return jnp.stack(flags + [nonfinite])
