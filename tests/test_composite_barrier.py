@@ -48,11 +48,22 @@ def _call(ctrl, plant, p_a, st):
     return ctrl(jnp.asarray(1.0), plant, p_a, st, KN)
 
 
+@eqx.filter_jit
+def _init(controller, sc):
+    return controller.init(sc).attitude
+
+
 def _attitude_init(controller):
     key = controller.variant
     if key not in _INIT:
-        _INIT[key] = controller.init(SC).attitude
+        _INIT[key] = _init(controller, SC)
     return _INIT[key]
+
+
+@eqx.filter_jit
+def _path_point_and_margins(mission, s, p, p_a):
+    geo = barrier.geometry(mission, s, p, p_a)
+    return geo.p_d, barrier.margins(geo, mission.eps)
 
 
 def random_state(seed, controller, n_attackers=1):
@@ -64,11 +75,11 @@ def random_state(seed, controller, n_attackers=1):
         s = jnp.asarray(r.uniform(0.0, 10.0))
         p_a = jnp.asarray(r.normal(size=(n_attackers, 3)) * 3.0 + np.array([3.0, 0.0, -4.0]))
         p = jnp.asarray(r.normal(size=3) * 2.0)
-        geo = barrier.geometry(mission, s, p, p_a)
-        d = p - geo.p_d
-        p = geo.p_d + d / jnp.linalg.norm(d) * r.uniform(0.07, 0.6)
-        geo = barrier.geometry(mission, s, p, p_a)
-        if all(float(v) > 0.05 for v in barrier.margins(geo, mission.eps).values()):
+        p_d, _ = _path_point_and_margins(mission, s, p, p_a)
+        d = p - p_d
+        p = p_d + d / jnp.linalg.norm(d) * r.uniform(0.07, 0.6)
+        _, margins = _path_point_and_margins(mission, s, p, p_a)
+        if all(float(v) > 0.05 for v in margins.values()):
             break
     n = SC.design.rbf.n
     N = n_attackers
@@ -239,6 +250,14 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
     lambda^2 term of D1 for the default variant."""
     ctrl = VARIANTS[variant]
     plant, p_a, st, _, _ = random_state(50 + seed, ctrl, 1 + seed % 2)
+    Vp_dot, expected = _composite_decrease(ctrl, plant, p_a, st)
+    assert float(Vp_dot) == pytest.approx(float(expected), rel=1e-9, abs=1e-11)
+
+
+@eqx.filter_jit
+def _composite_decrease(ctrl, plant, p_a, st):
+    """V_p' along pdot = alpha_v, sdot = v_d, pdot_a = What^T B_a, and the decrease that
+    Step 1 demands (one program: op by op it is a few hundred small compilations)."""
     vo = None if st.observer is None else st.observer.v_a_hat
     sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo)
     d_a = jnp.linalg.norm(plant.p - p_a, axis=-1)
@@ -254,12 +273,34 @@ def test_stabilising_function_gives_the_demanded_decrease(variant, seed):
         a0 = jax.jacfwd(KN.mission.path, argnums=0)(st.s, d_a) * v_d
         lam2 = ctrl.regularisation**2
         expected = expected + lam2 * (sf.G_2 @ a0 - sf.N) / (sf.G_2 @ sf.G_2 + lam2)
-    assert float(Vp_dot) == pytest.approx(float(expected), rel=1e-9, abs=1e-11)
+    return Vp_dot, expected
 
 
 def _rho(gamma, K, c):
     """max over eta of (gamma + K) eta^2 - gamma |eta|^3 / c = 4 c^2 (gamma + K)^3 / (27 gamma^2)."""
     return 4.0 * c**2 * (gamma + K) ** 3 / (27.0 * gamma**2)
+
+
+@eqx.filter_jit
+def _rows_and_residual(ctrl, plant, p_a, st):
+    """What the row tests of D7 and D13 read, in one program (evaluated op by op, the same
+    arithmetic costs a few hundred small compilations per shape): the stabilising
+    function's terms' rates along sdot = sigma, pdot = alpha_v, pdot_a = vhat_a, the
+    robust terms r(|G_1|) of each row, the tube barrier's gradients in s and p, the path
+    tangent's norm and Step 1's residual."""
+    vo, vp = st.observer.v_a_hat, st.v_a_pred
+    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
+    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
+    _, terms_dot = terms_and_rate(ctrl, st.s, plant.p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
+    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a, vp, ctrl.lookahead)  # (1 + N, N, 3)
+    G1_safe = jnp.sum(G1[1:], axis=0)  # the safety row's: of sum_i eta_a,i^2/2
+    grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
+    w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.path, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a, axis=-1)) ** 2) + EPS_R**2)
+    return dict(
+        terms_dot=terms_dot, r_e=rows_r(G1[0]), r_a=rows_r(G1_safe), eta_e=sf.eta_e, eta_a=sf.eta_a,
+        grad_s=grad_e[0][0], grad_p=grad_e[1][0], w=w, slack=sf.slack,
+        R=step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp),
+    )
 
 
 @pytest.mark.parametrize("variant", ["default", "lookahead"])  # D9's safety row is that of its look-ahead barrier
@@ -275,26 +316,20 @@ def test_per_barrier_rows_hold_and_bound_step1_as_theorem_5_1_needs(seed, yield_
     ctrl = dataclasses.replace(VARIANTS[variant], yield_path_speed=yield_path_speed)
     n_att = 1 + seed % 3  # one, two or three attackers: one safety row for their sum
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
-    vo, vp = st.observer.v_a_hat, st.v_a_pred
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
-    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
-    _, terms_dot = terms_and_rate(ctrl, st.s, plant.p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
-    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a, vp, ctrl.lookahead)  # (1 + N, N, 3)
-    G1_safe = jnp.sum(G1[1:], axis=0)  # the safety row's: of sum_i eta_a,i^2/2
+    q = {k: np.asarray(v) for k, v in _rows_and_residual(ctrl, plant, p_a, st).items()}
     (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
     dh = np.asarray(st.delta_hat)
-    r_e, r_a = float(dh @ np.asarray(rows_r(G1[0]))), float(dh @ np.asarray(rows_r(G1_safe)))
-    eta_e, eta_a = float(sf.eta_e), float(np.linalg.norm(np.asarray(sf.eta_a)))
-    Va_dot = float(jnp.sum(terms_dot[1:]))
-    Ve_dot = terms_dot[0]
+    r_e, r_a = float(dh @ q["r_e"]), float(dh @ q["r_a"])
+    eta_e, eta_a = float(q["eta_e"]), float(np.linalg.norm(q["eta_a"]))
+    Va_dot = float(np.sum(q["terms_dot"][1:]))
+    Ve_dot = float(q["terms_dot"][0])
     assert Va_dot <= g_a * eta_a**2 * (1 - eta_a / c_a) - r_a + 1e-10
-    grad_e = jax.jacfwd(barrier.barrier_terms, argnums=(1, 2))(KN.mission, st.s, plant.p, p_a)
-    w = jnp.sqrt(jnp.sum(jax.jacfwd(KN.mission.path, argnums=0)(st.s, jnp.linalg.norm(plant.p - p_a, axis=-1)) ** 2) + EPS_R**2)
-    g_s_col = (grad_e[0][0] / w) ** 2 if yield_path_speed else 0.0
-    row_e = float(jnp.sqrt(grad_e[1][0] @ grad_e[1][0] + g_s_col + EPS_R**2))
-    slack = float(sf.slack) * row_e
-    assert float(Ve_dot) <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r_e + slack + 1e-10
-    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp))
+    grad_s, grad_p = q["grad_s"], q["grad_p"]
+    g_s_col = (grad_s / float(q["w"])) ** 2 if yield_path_speed else 0.0
+    row_e = float(np.sqrt(grad_p @ grad_p + g_s_col + EPS_R**2))
+    slack = float(q["slack"]) * row_e
+    assert Ve_dot <= g_e * eta_e**2 * (1 - abs(eta_e) / c_e) - r_e + slack + 1e-10
+    R = float(q["R"])
     # the robust terms of the rows bound those of Step 1 within 2 eps_r per attacker
     bound = _rho(g_e, GAINS.K_e, c_e) + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
     assert R <= bound + 1e-10, (R, bound)
@@ -414,22 +449,16 @@ def test_d13s_tube_row_holds_and_bounds_step1_as_theorem_5_1_needs(seed):
     ctrl = VARIANTS["tube-cbf"]
     n_att = 1 + seed % 3
     plant, p_a, st, _, _ = random_state(300 + seed, ctrl, n_att)
-    vo, vp = st.observer.v_a_hat, st.v_a_pred
-    sf = ctrl.stabilising_function(KN, st.s, plant.p, p_a, st.W_hat, st.delta_hat, vo, vp)
-    va_hat = ctrl.attacker_velocity_estimate(KN, plant.p, p_a, st.W_hat, vo)
-    _, terms_dot = terms_and_rate(ctrl, st.s, plant.p, p_a, vp, sf.sigma, sf.alpha_v, va_hat, va_hat)
-    G1 = -jax.jacfwd(barrier.barrier_terms, argnums=3)(KN.mission, st.s, plant.p, p_a, vp, ctrl.lookahead)
-    G1_safe = jnp.sum(G1[1:], axis=0)
+    q = {k: np.asarray(v) for k, v in _rows_and_residual(ctrl, plant, p_a, st).items()}
     (g_e, g_a), (c_e, c_a) = ctrl.growth, ctrl.ceiling
     dh = np.asarray(st.delta_hat)
-    r_e, r_a = float(dh @ np.asarray(rows_r(G1[0]))), float(dh @ np.asarray(rows_r(G1_safe)))
-    eta_e, eta_a = float(sf.eta_e), float(np.linalg.norm(np.asarray(sf.eta_a)))
-    assert float(jnp.sum(terms_dot[1:])) <= g_a * eta_a**2 * (1 - eta_a / c_a) - r_a + 1e-10
-    grad_e = jax.jacfwd(barrier.barrier_terms, argnums=2)(KN.mission, st.s, plant.p, p_a)
-    row_e = float(jnp.sqrt(grad_e[0] @ grad_e[0] + EPS_R**2))
-    slack = float(sf.slack) * row_e
-    assert float(terms_dot[0]) <= 0.5 * g_e * (c_e**2 - eta_e**2) - r_e + slack + 1e-10
-    R = float(step1_residual(ctrl, sf, st.s, plant.p, p_a, va_hat, st.delta_hat, vp))
+    r_e, r_a = float(dh @ q["r_e"]), float(dh @ q["r_a"])
+    eta_e, eta_a = float(q["eta_e"]), float(np.linalg.norm(q["eta_a"]))
+    assert float(np.sum(q["terms_dot"][1:])) <= g_a * eta_a**2 * (1 - eta_a / c_a) - r_a + 1e-10
+    row_e = float(np.sqrt(q["grad_p"] @ q["grad_p"] + EPS_R**2))
+    slack = float(q["slack"]) * row_e
+    assert float(q["terms_dot"][0]) <= 0.5 * g_e * (c_e**2 - eta_e**2) - r_e + slack + 1e-10
+    R = float(q["R"])
     K_e = float(GAINS.K_e)
     bound = (K_e - g_e / 2) * eta_e**2 + g_e * c_e**2 / 2 + _rho(g_a, GAINS.K_a, c_a) + 2 * EPS_R * float(dh.sum()) + slack
     assert R <= bound + 1e-10, (R, bound)
