@@ -321,6 +321,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     per_save = int(round(settings.save_dt * control.rate_hz))
     ts = jnp.asarray(scenario.save_times)
     n_save = ts.shape[0]
+    n_samples = per_save * (n_save - 1)  # K: the horizon's samples
     plant, attackers = scenario.plant, scenario.attackers
     n_flags = len(MARGIN_NAMES) + 2
 
@@ -346,12 +347,15 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     sensing = scenario.sensing
 
     def sample(carry, _):
-        y, k, alive, mask, line, xw = carry
+        y, k, alive, mask, line, xw, j = carry
         t = k * T
         out, flags, ctrl, line, seen = control_sample(scenario, controller, k, y, line)
-        stop = alive & jnp.any(flags)
+        # sample j = K is the end state's check, and the samples after it only fill the
+        # last interval: they neither stop the run nor advance it
+        stop = alive & jnp.any(flags) & (j <= n_samples)
         mask = jnp.where(stop, flags, mask)
         alive = alive & ~stop
+        advance = alive & (j < n_samples)
         sol = diffrax.diffeqsolve(
             term, solver, t0=t, t1=t + T, dt0=None, y0=(y.plant, y.p_a, y.rotors),
             args=(out.F, out.tau, None if wind is None else C_w @ xw),
@@ -360,10 +364,10 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         )
         ps, p_a, rotors = jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
         nxt = ClosedLoopState(plant=ps, p_a=p_a, controller=ctrl, rotors=rotors)
-        y = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, y)
+        y = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), nxt, y)
         if wind is not None:  # the turbulence filters' exact step, driven by sample k's draw
             xw = wind.advance(xw, k, Phi_w, Lq_w)
-        return (y, k + alive.astype(k.dtype), alive, mask, line, xw), seen
+        return (y, k + advance.astype(k.dtype), alive, mask, line, xw, j + 1), seen
 
     def interval(carry, _):
         carry, seen = jax.lax.scan(sample, carry, None, length=per_save)
@@ -375,17 +379,18 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
     k0 = jnp.array(0, dtype=jnp.int64)
     line = None if sensing is None else sensing.start(y0.plant, y0.p_a)
     xw0 = None if wind is None else wind.initial_state(T)  # turbulence at t = 0
-    start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line, xw0)
-    (y_end, k_end, alive, mask, line_end, _), (ys, t_saved, seen_saved) = jax.lax.scan(
-        interval, start, None, length=n_save - 1
+    start = (y0, k0, jnp.array(True), jnp.zeros(n_flags, dtype=bool), line, xw0, k0)
+    # the saved intervals, and one more whose first sample checks the end state: a run
+    # that stops mid-interval keeps its state, and a stop found at the horizon's last
+    # sample is seen there. One scan, so the law is compiled once, not twice
+    (y_end, k_end, alive, mask, _, _, _), (ys, t_saved, seen_saved) = jax.lax.scan(
+        interval, start, None, length=n_save
     )
-    # a run that stops mid-interval: its end state is checked once more at t_end (a stop
-    # found in the last sample of the horizon is seen here too)
-    _, end_flags, _, _, seen_final = control_sample(scenario, controller, k_end, y_end, line_end)
-    late = alive & jnp.any(end_flags)
-    mask = jnp.where(late, end_flags, mask)
+    ys, t_saved = jax.tree_util.tree_map(lambda x: x[:-1], (ys, t_saved))
+    seen_saved, seen_final = jax.tree_util.tree_map(lambda x: x[:-1], seen_saved), jax.tree_util.tree_map(lambda x: x[-1], seen_saved)
+    late = ~alive & (k_end == n_samples)  # stopped by the end state's check
     t_saved = jnp.where(late & (jnp.arange(n_save - 1) == n_save - 2), jnp.inf, t_saved)
-    stopped = ~alive | late
+    stopped = ~alive
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
     t_all = jnp.concatenate([jnp.zeros(1), t_saved])
     steps = k_end * control.substeps
@@ -399,7 +404,7 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         num_steps=steps,
         num_accepted_steps=steps,
         num_rejected_steps=jnp.zeros_like(steps),
-        measured=None if sensing is None else _measured_at_saves(seen_saved, tuple(seen_final)),
+        measured=None if sensing is None else _measured_at_saves(seen_saved, seen_final),
     )
 
 
