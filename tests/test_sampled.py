@@ -133,6 +133,16 @@ def test_a_failing_run_stops_at_a_sample_and_says_why():
     assert r.t[-1] == pytest.approx(r.violation.t)
     assert r.signals["u"][-1, 2] <= 0.0 and np.all(r.signals["u"][:-1, 2] > 0.0)
     assert "turned over" in r.message
+    # a horizon that ends at that very sample: the end state's own check sees the stop,
+    # and a horizon one sample shorter completes
+    for n_less, status in ((0, "thrust_reversed"), (1, "completed")):
+        t_end = round(r.violation.t - n_less / 200.0, 9)
+        short = dataclasses.replace(scenarios.paper(duration=t_end), solver=dataclasses.replace(sc.solver, save_dt=0.005))
+        e = simulate(sampled(short, 200.0), CompositeBarrier.printed())
+        assert e.status == status, e.message
+        assert e.t[-1] == pytest.approx(t_end) and len(e.t) == round(t_end / 0.005) + 1
+        te, tr = np.round(e.t, 9), np.round(r.t, 9)  # the same flight where both saved
+        np.testing.assert_allclose(e.signals["u"][np.isin(te, tr), 2], r.signals["u"][np.isin(tr, te), 2], rtol=1e-12)
 
 
 def test_bad_rates_are_refused_on_one_line(paper, tmp_path, capsys):
