@@ -387,7 +387,8 @@ def solve_sampled(scenario: Scenario, controller: AbstractController) -> RawSolu
         interval, start, None, length=n_save
     )
     ys, t_saved = jax.tree_util.tree_map(lambda x: x[:-1], (ys, t_saved))
-    seen_saved, seen_final = jax.tree_util.tree_map(lambda x: x[:-1], seen_saved), jax.tree_util.tree_map(lambda x: x[-1], seen_saved)
+    seen_final = jax.tree_util.tree_map(lambda x: x[-1], seen_saved)  # the end state's measurement
+    seen_saved = jax.tree_util.tree_map(lambda x: x[:-1], seen_saved)
     late = ~alive & (k_end == n_samples)  # stopped by the end state's check
     t_saved = jnp.where(late & (jnp.arange(n_save - 1) == n_save - 2), jnp.inf, t_saved)
     stopped = ~alive
