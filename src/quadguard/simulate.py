@@ -169,17 +169,60 @@ class RawSolution(eqx.Module):
     measured: tuple | None = None
 
 
-def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
-    """Integrate the closed loop over ``[0, scenario.duration]``. Pure and jittable.
+class _RememberedStep(diffrax.AbstractAdaptiveStepSizeController):
+    """diffrax's PID controller, whose state also keeps the step it proposes next.
 
-    Continuous-time control (the default), or sampled-data control when
-    ``scenario.control.rate_hz`` is set (:func:`solve_sampled`)."""
-    check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing, scenario.wind)  # static
-    if scenario.control.rate_hz is not None:
-        return solve_sampled(scenario, controller)
+    A solve that stops on its step budget and is resumed from its saved state
+    (:func:`advance`) needs that step: ``SaveAt(controller_state=True)`` returns the
+    controller's state but not the proposal. With it, the resumed solve takes the very
+    steps the uninterrupted one would have, to the bit. The step sizes are the PID
+    controller's own; this only remembers them."""
+
+    pid: diffrax.PIDController
+
+    @property
+    def rtol(self):
+        return self.pid.rtol
+
+    @property
+    def atol(self):
+        return self.pid.atol
+
+    @property
+    def norm(self):
+        return self.pid.norm
+
+    def wrap(self, direction):
+        return _RememberedStep(self.pid.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        tnext, state = self.pid.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return tnext, (state, jnp.asarray(tnext - t0))
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
+        state, _ = controller_state
+        keep, next_t0, next_t1, jump, state, result = self.pid.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, state
+        )
+        return keep, next_t0, next_t1, jump, (state, jnp.asarray(next_t1 - next_t0)), result
+
+
+class _Problem(eqx.Module):
+    """The continuous closed loop as diffrax integrates it: one flat state vector, its
+    right-hand side, the stopping events, the solver and its step-size control."""
+
+    x0: Array
+    unravel: object = eqx.field(static=True)
+    term: diffrax.ODETerm
+    solver: diffrax.AbstractSolver
+    controller: _RememberedStep
+    event: diffrax.Event
+    ts: Array
+    stops: bool = eqx.field(static=True)
+
+
+def _problem(scenario: Scenario, controller: AbstractController) -> _Problem:
     settings = scenario.solver
-    ts = jnp.asarray(scenario.save_times)
-    args = (scenario, controller)
 
     def least_margin(t, y, args, **kwargs):
         # one real-valued event for the four margins: the least of them reaches 0 where
@@ -217,38 +260,51 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     def vector_field(t, x, args):
         return jax.flatten_util.ravel_pytree(closed_loop_vector_field(t, unravel(x), args))[0]
 
-    event = diffrax.Event(
-        cond_fn=tuple(flat(c) for c in conds + (nonfinite,)),
-        root_finder=optx.Newton(rtol=1e-10, atol=1e-10),
-    )
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field),
-        _solver(settings.solver),
-        t0=0.0,
-        t1=scenario.duration,
-        dt0=settings.dt0,
-        y0=x0,
-        args=args,
-        saveat=diffrax.SaveAt(ts=ts, t1=True),
-        stepsize_controller=diffrax.PIDController(
+    return _Problem(
+        x0=x0,
+        unravel=unravel,
+        term=diffrax.ODETerm(vector_field),
+        solver=_solver(settings.solver),
+        controller=_RememberedStep(diffrax.PIDController(
             rtol=settings.rtol, atol=settings.atol, dtmin=settings.dtmin, force_dtmin=False,
             norm=lambda e: _physics_norm(unravel(e)),
+        )),
+        event=diffrax.Event(
+            cond_fn=tuple(flat(c) for c in conds + (nonfinite,)),
+            root_finder=optx.Newton(rtol=1e-10, atol=1e-10),
         ),
-        event=event,
-        max_steps=settings.max_steps,
+        ts=jnp.asarray(scenario.save_times),
+        stops=stops,
+    )
+
+
+def _diffeqsolve(problem: _Problem, scenario: Scenario, controller: AbstractController, **kwargs):
+    return diffrax.diffeqsolve(
+        problem.term,
+        problem.solver,
+        t1=scenario.duration,
+        args=(scenario, controller),
+        stepsize_controller=problem.controller,
+        event=problem.event,
         throw=False,
         # nothing differentiates a run in reverse: ForwardMode's plain while loop, without
         # the checkpointing reverse mode would need, traces and lowers a quarter faster
         adjoint=diffrax.ForwardMode(),
+        **kwargs,
     )
-    n = ts.shape[0]
-    ys = jax.vmap(unravel)(sol.ys[:n])
+
+
+def _raw_solution(problem: _Problem, scenario, controller, sol_ts, sol_xs, result, event_mask, steps) -> RawSolution:
+    """The :class:`RawSolution` of a solve's saves (``n`` grid slots and t1's)."""
+    unravel = problem.unravel
+    n = problem.ts.shape[0]
+    ys = jax.vmap(unravel)(sol_xs[:n])
     # the end of the run is the last finite save: t1's slot, or, for a run an event ended,
     # the slot after the last saved time (where diffrax writes the event time)
-    last = jnp.max(jnp.where(jnp.isfinite(sol.ts), jnp.arange(n + 1), -1))
-    y_final = unravel(sol.ys[last])
-    mask = tuple(sol.event_mask)
-    if stops:
+    last = jnp.max(jnp.where(jnp.isfinite(sol_ts), jnp.arange(n + 1), -1))
+    y_final = unravel(sol_xs[last])
+    mask = tuple(event_mask)
+    if problem.stops:
         # the margin event, as one flag per margin: the least margin at the event's state
         # is the one that reached 0
         which = jnp.argmin(_margin_vector(_margins_of(y_final, scenario, controller)))
@@ -256,16 +312,142 @@ def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
     else:
         mask = (jnp.array(False),) * (len(MARGIN_NAMES) + 1) + mask
     return RawSolution(
-        ts=sol.ts[:n],
+        ts=sol_ts[:n],
         ys=ys,
-        t_final=sol.ts[last],
+        t_final=sol_ts[last],
         y_final=y_final,
-        result=sol.result._value,
+        result=result,
         event_mask=mask,
-        num_steps=sol.stats["num_steps"],
-        num_accepted_steps=sol.stats["num_accepted_steps"],
-        num_rejected_steps=sol.stats["num_rejected_steps"],
+        num_steps=steps[0],
+        num_accepted_steps=steps[1],
+        num_rejected_steps=steps[2],
     )
+
+
+def _steps(sol) -> tuple:
+    return tuple(sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps"))
+
+
+def solve(scenario: Scenario, controller: AbstractController) -> RawSolution:
+    """Integrate the closed loop over ``[0, scenario.duration]``. Pure and jittable.
+
+    Continuous-time control (the default), or sampled-data control when
+    ``scenario.control.rate_hz`` is set (:func:`solve_sampled`)."""
+    check_control(scenario.control, scenario.duration, scenario.solver.save_dt, scenario.sensing, scenario.wind)  # static
+    if scenario.control.rate_hz is not None:
+        return solve_sampled(scenario, controller)
+    settings = scenario.solver
+    problem = _problem(scenario, controller)
+    sol = _diffeqsolve(
+        problem, scenario, controller, t0=0.0, dt0=settings.dt0, y0=problem.x0,
+        saveat=diffrax.SaveAt(ts=problem.ts, t1=True), max_steps=settings.max_steps,
+    )
+    return _raw_solution(problem, scenario, controller, sol.ts, sol.ys, sol.result._value, sol.event_mask, _steps(sol))
+
+
+# --- a run in segments: the same solve, paused every few hundred steps --------------------
+
+
+class Segment(eqx.Module):
+    """A continuous run in flight, between two calls of :func:`advance`: everything
+    diffrax needs to go on as if it had never stopped (the state, the next step, the
+    solver's first-same-as-last stage and the step-size controller's history), what it
+    has saved so far, and its counts. Arrays only, so a batch of runs is one Segment
+    with a leading axis, and a finished lane can be refilled with a new run
+    (:mod:`quadguard.study.sweep.lanes`)."""
+
+    t: Scalar  # where the run stands
+    x: Array  # its flat state there
+    dt: Scalar  # the step diffrax proposes next
+    solver_state: PyTree
+    controller_state: PyTree
+    ts: Array  # the saves so far, as solve's (n + 1,): +inf where not yet saved
+    xs: Array
+    saved: Array  # how many grid points are saved
+    steps: Array  # (num_steps, num_accepted_steps, num_rejected_steps) so far
+    result: Array  # diffrax's RESULTS code of the last segment
+    event_mask: tuple
+    done: Array
+
+
+def start(scenario: Scenario, controller: AbstractController) -> Segment:
+    """A run at t = 0, before its first step: what :func:`solve` starts from."""
+    problem = _problem(scenario, controller)
+    settings = scenario.solver
+    terms = problem.term
+    args = (scenario, controller)
+    tnext, ctrl_state = problem.controller.init(terms, 0.0, scenario.duration, problem.x0, settings.dt0, args, None, None)
+    tnext = jnp.minimum(tnext, scenario.duration)
+    n = problem.ts.shape[0]
+    dim = problem.x0.shape[0]
+    n_events = len(problem.event.cond_fn)
+    zero = jnp.zeros((), dtype=jnp.int64)
+    return Segment(
+        t=jnp.zeros(()),
+        x=problem.x0,
+        dt=jnp.asarray(tnext),
+        solver_state=problem.solver.init(terms, 0.0, tnext, problem.x0, args),
+        controller_state=jax.tree_util.tree_map(jnp.asarray, ctrl_state),
+        ts=jnp.full(n + 1, jnp.inf),
+        xs=jnp.full((n + 1, dim), jnp.inf),
+        saved=zero,
+        steps=jnp.zeros(3, dtype=jnp.int64),
+        result=jnp.asarray(diffrax.RESULTS.successful._value),
+        event_mask=tuple(jnp.array(False) for _ in range(n_events)),
+        done=jnp.array(False),
+    )
+
+
+def advance(scenario: Scenario, controller: AbstractController, seg: Segment, steps: int) -> Segment:
+    """At most ``steps`` more solver steps of the run ``seg`` (a finished run stays as it
+    is). ``start`` then ``advance`` until ``done`` takes the steps :func:`solve` takes and
+    saves what it saves, to the bit; the run's step budget (``SolverSettings.max_steps``)
+    must be a multiple of ``steps``."""
+    settings = scenario.solver
+    if settings.max_steps % steps:
+        raise ValueError(f"the step budget {settings.max_steps} is not a multiple of the segment's {steps} steps")
+    problem = _problem(scenario, controller)
+    T = scenario.duration
+    t0 = jnp.where(seg.done, T, seg.t)  # a finished run has nothing left to integrate
+    # the grid points already saved are saved again at t0 (diffrax saves only within
+    # [t0, t1]) and dropped below
+    sol = _diffeqsolve(
+        problem, scenario, controller, t0=t0, dt0=seg.dt, y0=seg.x,
+        saveat=diffrax.SaveAt(ts=jnp.maximum(problem.ts, t0), t1=True, solver_state=True, controller_state=True),
+        max_steps=steps, solver_state=seg.solver_state, controller_state=seg.controller_state, made_jump=False,
+    )
+    n = problem.ts.shape[0]
+    slot = jnp.arange(n + 1)
+    # the segment's end: t1's save, in the slot after its last grid point
+    end = jnp.max(jnp.where(jnp.isfinite(sol.ts), slot, -1))
+    total = seg.steps + jnp.stack(_steps(sol))
+    paused = (sol.result == diffrax.RESULTS.max_steps_reached) & (total[0] < settings.max_steps)
+    # grid points this segment saved: from seg.saved up to the end's slot (a paused
+    # segment's end is not a grid point, the next segment saves that slot)
+    fresh = (slot >= seg.saved) & (paused & (slot < end) | ~paused)
+    ts = jnp.where(fresh, sol.ts, seg.ts)
+    xs = jnp.where(fresh[:, None], sol.ys, seg.xs)
+    nxt = Segment(
+        t=sol.ts[end],
+        x=sol.ys[end],
+        dt=sol.controller_state[1],
+        solver_state=sol.solver_state,
+        controller_state=sol.controller_state,
+        ts=ts,
+        xs=xs,
+        saved=jnp.where(paused, end, n),
+        steps=total,
+        result=sol.result._value,
+        event_mask=tuple(sol.event_mask),
+        done=~paused,
+    )
+    return jax.tree_util.tree_map(lambda old, new: jnp.where(seg.done, old, new), seg, nxt)
+
+
+def finish(scenario: Scenario, controller: AbstractController, seg: Segment) -> RawSolution:
+    """The :class:`RawSolution` of a finished run, as :func:`solve` returns it."""
+    problem = _problem(scenario, controller)
+    return _raw_solution(problem, scenario, controller, seg.ts, seg.xs, seg.result, seg.event_mask, tuple(seg.steps))
 
 
 def _event_flags(scenario: Scenario, controller: AbstractController, y: ClosedLoopState, u3: Scalar) -> Array:

@@ -11,6 +11,9 @@ figures (:mod:`quadguard.study.sweep.report`). See docs/sweeps.md.
   with copies of its last run, whose results are dropped), so every chunk has the
   same shapes and reuses one compiled program; JAX's persistent compilation cache
   (enabled by the CLI) carries it to the next process.
+* **Lanes.** An adaptive-step sweep's runs do not wait for each other: each worker keeps
+  a chunk's worth of them in flight and starts the next run in the lane of one that ended
+  (:mod:`quadguard.study.sweep.lanes`); a chunk is written once its last run has ended.
 * **Resumable.** Rerunning the same command computes only the missing chunks; a
   different command on the same folder is refused.
 * **Dask.** ``--dask ADDRESS`` sends chunks to a ``dask.distributed`` scheduler;
@@ -287,32 +290,17 @@ def _status_columns(metrics: dict[str, np.ndarray], scenario) -> dict[str, list]
     return out
 
 
-def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
-    """Compute chunk ``c`` of the sweep described by ``payload`` (in this process).
-
-    Returns a dict with the chunk's ``table`` (a ``pyarrow.Table``, one row per run),
-    and ``pid``, ``compiled`` and ``compile_s`` (whether and how long this call
-    compiled) so callers can see that each process compiles once.
-    """
-    import jax
+def chunk_table(prep: Prepared, runs: np.ndarray, values: list[np.ndarray], out: dict[str, np.ndarray]):
+    """A chunk's rows (a ``pyarrow.Table``): each run's drawn values, its ending and its
+    metrics (``out``, one entry per run along the leading axis, in the order of ``runs``)."""
     import pyarrow as pa
 
     from quadguard.study.sweep.batch import METRICS, SERIES_COLUMNS
-    from quadguard.study.sweep.params import sample, value_columns
+    from quadguard.study.sweep.params import value_columns
 
-    prep = _prepared_from_payload(payload)
-    compiled, compile_s, compiled_now = _compiled_chunk(payload, chunk_size)
-    runs = chunk_runs(c, chunk_size, prep.config.n)
-    if runs.size == 0:
-        raise SweepError(f"chunk {c} is past the end of a {prep.config.n}-run sweep")
-    padded = np.concatenate([runs, np.full(chunk_size - runs.size, runs[-1], dtype=np.int64)])
-    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, padded)]
-    t0 = time.perf_counter()
-    out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: runs.size], compiled(padded, values))
-    wall = time.perf_counter() - t0
     ends = _status_columns(out, prep.scenario)
     cols: dict[str, Any] = {"run": runs}
-    cols.update(value_columns(list(prep.specs), [v[: runs.size] for v in values]))
+    cols.update(value_columns(list(prep.specs), values))
     cols["status"] = ends["status"]
     cols["violated_constraint"] = pa.array(ends["violated_constraint"], type=pa.string())
     cols["stop_constraint"] = pa.array(ends["stop_constraint"], type=pa.string())
@@ -329,9 +317,33 @@ def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
     for name in SERIES_COLUMNS:  # one fixed-size list per run (time-major, attackers last)
         flat = np.ascontiguousarray(out[name], dtype=np.float64).reshape(runs.size, -1)
         cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), flat.shape[1])
+    return pa.table(cols)
+
+
+def compute_chunk(payload: str, c: int, chunk_size: int) -> dict[str, Any]:
+    """Compute chunk ``c`` of the sweep described by ``payload`` (in this process).
+
+    Returns a dict with the chunk's ``table`` (a ``pyarrow.Table``, one row per run),
+    and ``pid``, ``compiled`` and ``compile_s`` (whether and how long this call
+    compiled) so callers can see that each process compiles once.
+    """
+    import jax
+
+    from quadguard.study.sweep.params import sample
+
+    prep = _prepared_from_payload(payload)
+    compiled, compile_s, compiled_now = _compiled_chunk(payload, chunk_size)
+    runs = chunk_runs(c, chunk_size, prep.config.n)
+    if runs.size == 0:
+        raise SweepError(f"chunk {c} is past the end of a {prep.config.n}-run sweep")
+    padded = np.concatenate([runs, np.full(chunk_size - runs.size, runs[-1], dtype=np.int64)])
+    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, padded)]
+    t0 = time.perf_counter()
+    out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: runs.size], compiled(padded, values))
+    wall = time.perf_counter() - t0
     return {
         "chunk": c,
-        "table": pa.table(cols),
+        "table": chunk_table(prep, runs, [v[: runs.size] for v in values], out),
         "pid": os.getpid(),
         "compiled": compiled_now,
         "compile_s": compile_s if compiled_now else 0.0,
@@ -478,7 +490,12 @@ def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: in
     operations across threads. Chunks are independent, so ``workers`` threads run
     that many programs at once; XLA releases the GIL while a program runs. The
     program is compiled once, before the threads start, and shared by them.
+
+    An adaptive-step sweep's runs go through lanes instead (:func:`_lane_compute`).
     """
+    if lane_steps(_prepared_from_payload(payload)) is not None:
+        yield from _lane_compute(payload, chunks, chunk_size, workers)
+        return
     if workers <= 1 or len(chunks) <= 1:
         for c in chunks:
             yield compute_chunk(payload, c, chunk_size)
@@ -506,6 +523,118 @@ def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: in
                     res = {**res, "compiled": True, "compile_s": compile_s}
                     compiled_here = False
                 yield res
+
+
+def lane_steps(prep: Prepared) -> int | None:
+    """The segment length in solver steps if this sweep's runs go through lanes
+    (:mod:`quadguard.study.sweep.lanes`): an adaptive-step sweep whose step budget has a
+    divisor near 200. ``None``: its chunks are computed in lockstep (a sampled-data
+    sweep, whose runs take a fixed number of steps, or an awkward budget)."""
+    from quadguard.study.sweep.lanes import segment_steps
+
+    if prep.scenario.control.rate_hz is not None:
+        return None
+    return segment_steps(prep.scenario.solver.max_steps)
+
+
+@functools.lru_cache(maxsize=4)
+def _lane_slot(program_key: str, lanes: int, steps: int) -> list:
+    """The memo of compiled lane programs (as :func:`_program_slot`)."""
+    return []
+
+
+def _compiled_lanes(payload: str, lanes: int):
+    """The lane programs of one sweep, compiled once per process: ``(fns, compile_s,
+    compiled_now)``, ``fns`` a :class:`~quadguard.study.sweep.lanes.LaneFns` whose
+    ``step`` and ``reduce`` are the compiled programs."""
+    from quadguard.study.sweep.lanes import make_lane_fns
+    from quadguard.study.sweep.params import sample
+
+    prep = _prepared_from_payload(payload)
+    steps = lane_steps(prep)
+    slot = _lane_slot(prep.program_key, lanes, steps)
+    if slot:
+        return (*slot[0], False)
+    fns = make_lane_fns(prep.scenario, prep.controller, prep.specs, lanes, steps)
+    index = np.zeros(lanes, dtype=np.int64)
+    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, index)]
+    mask = np.zeros(lanes, dtype=bool)
+    t0 = time.perf_counter()
+    seg = fns.empty()
+    fns = dataclasses.replace(
+        fns, step=fns.step.lower(seg, index, values, mask, mask).compile(), reduce=fns.reduce.lower(seg, index, values).compile()
+    )
+    slot.append((fns, time.perf_counter() - t0))
+    return (*slot[0], True)
+
+
+def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int):
+    """Compute ``chunks`` through lanes (:mod:`quadguard.study.sweep.lanes`): their runs
+    form one queue, ``workers`` threads each keep ``chunk_size`` of them in flight, and a
+    chunk is yielded (as :func:`compute_chunk` returns it) once its last run has ended.
+    The programs are compiled once, before the threads start, and shared by them."""
+    import queue
+    import threading
+
+    from quadguard.study.sweep.lanes import run_lanes
+    from quadguard.study.sweep.params import sample
+
+    prep = _prepared_from_payload(payload)
+    fns, compile_s, compiled_here = _compiled_lanes(payload, chunk_size)
+    runs = np.concatenate([chunk_runs(c, chunk_size, prep.config.n) for c in chunks])
+    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, runs)]
+    taken = iter(range(runs.size))
+    lock = threading.Lock()
+
+    def next_run():
+        with lock:
+            k = next(taken, None)
+        return None if k is None else (int(runs[k]), [v[k] for v in values])
+
+    results: queue.Queue = queue.Queue()
+
+    def work():
+        try:
+            for batch in run_lanes(fns, next_run):
+                results.put(("runs", batch))
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            results.put(("error", exc))
+        finally:
+            results.put(("done", None))
+
+    n_threads = max(1, min(workers, -(-runs.size // chunk_size)))
+    threads = [threading.Thread(target=work, name=f"quadguard-lanes-{k}", daemon=True) for k in range(n_threads)]
+    t0 = time.perf_counter()
+    for th in threads:
+        th.start()
+    pending: dict[int, dict[int, dict]] = {c: {} for c in chunks}
+    running = n_threads
+    while running:
+        kind, item = results.get()
+        if kind == "done":
+            running -= 1
+            continue
+        if kind == "error":
+            raise item
+        index, _, out = item
+        for j, i in enumerate(index):
+            c = int(i) // chunk_size
+            pending[c][int(i)] = {k: v[j] for k, v in out.items()}
+            members = chunk_runs(c, chunk_size, prep.config.n)
+            if len(pending[c]) < members.size:
+                continue
+            rows = pending.pop(c)
+            metrics = {k: np.stack([rows[int(r)][k] for r in members]) for k in rows[int(members[0])]}
+            chunk_values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, members)]
+            yield {
+                "chunk": c,
+                "table": chunk_table(prep, members, chunk_values, metrics),
+                "pid": os.getpid(),
+                "compiled": compiled_here,
+                "compile_s": compile_s if compiled_here else 0.0,
+                "wall_s": time.perf_counter() - t0,
+            }
+            compiled_here = False
 
 
 def _dask_submit(address, payload: str, chunks: list[int], chunk_size: int, tag: str):
