@@ -25,8 +25,8 @@ docs/numerics.md, "Why rtol 1e-5"; never loosened here for speed):
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
   paper's full 20-s horizon in a fresh process, with its violation rates, in the sweep's
-  automatic chunks with a step budget of 3,000 per run (``T20_OPTIONS``): 16 lanes per core,
-  refilled as runs end (the sweep's default ``--workers``; docs/sweeps.md, "Lanes").
+  automatic chunks with a step budget of 3,000 per run (``T20_OPTIONS``), one chunk per core at once
+  (the sweep's default ``--workers``).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
 Prints a table and writes the same numbers, the machine description and notes to

@@ -321,6 +321,24 @@ def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.study
+def test_lanes_compute_every_run_once_with_the_lockstep_numbers(reference, tmp_path):
+    """``--lanes``: the runs go through two lanes per thread, refilled as runs end. Every
+    run is computed once, into its own chunk, and the runs that take the same steps as in
+    lockstep have its numbers to the batch's rounding (the stiff ones may end otherwise:
+    docs/sweeps.md, "Lanes")."""
+    ref_out, _ = reference
+    outcome = run_sweep(CONFIG, tmp_path / "lanes", chunk_size=CHUNK, workers=2, lanes=True, figures=False)
+    assert outcome.computed_chunks == list(range(CONFIG.n // CHUNK))
+    lanes, lock = read_runs(tmp_path / "lanes"), read_runs(ref_out)
+    assert lanes["run"] == list(range(CONFIG.n))
+    same = np.asarray(lanes["num_steps"]) == np.asarray(lock["num_steps"])
+    assert same.sum() >= CONFIG.n // 2
+    for name in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "peak_thrust", "duration_s"):
+        np.testing.assert_allclose(np.asarray(lanes[name])[same], np.asarray(lock[name])[same], rtol=1e-4, err_msg=name)
+
+
+@pytest.mark.slow
 @pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_report_and_figures(reference):
     out, outcome = reference

@@ -10,14 +10,17 @@ Here the runs go through ``lanes`` slots instead. One program (:func:`make_lane_
 advances every slot by a segment of a few hundred steps
 (:func:`quadguard.simulate.advance`); between segments the host takes the runs that have
 ended out of their slots and starts the next runs of the queue in them. A run in a slot
-takes exactly the steps :func:`quadguard.simulate.solve` takes, to the bit, so its
-results do not depend on the slot, the segment length or its neighbours. What is left of
+takes the steps :func:`quadguard.simulate.solve` takes, to the bit of the batch's
+rounding (:func:`run_lanes` on what that rounding depends on). What is left of
 the lockstep is the rest of a segment when a run ends, and the sweep's tail, when the
 queue is empty and the last runs finish.
 
 The runs that have ended are reduced to their metrics
 (:func:`quadguard.study.sweep.batch.reduce_solution`) in batches of ``lanes`` by a
 second program.
+
+Opt-in (``quadguard sweep --lanes``), not the default: a run's last bits depend on the
+runs beside it (:func:`run_lanes`), so a repeated sweep is not guaranteed the same table.
 """
 
 from __future__ import annotations
@@ -124,7 +127,16 @@ def run_lanes(
 
     ``next_run()`` gives a run's ``(index, values)`` (one array per spec, without the
     batch axis) or ``None``. Yields ``(run indices, values, metrics)`` for batches of
-    ended runs, in the order they ended (each array with a leading axis of the batch)."""
+    ended runs, in the order they ended (each array with a leading axis of the batch).
+
+    A run's numbers depend on the runs beside it and on when it starts, in the last bits:
+    XLA's CPU code for a batch does not give every lane the same rounding (a run started
+    one segment later differs by 1e-16 after 200 steps, which a stiff run grows to 1e-2;
+    docs/sweeps.md, "Lanes"). The sequence here is fixed by the runs ``next_run`` gives
+    and their step counts, and the same runs in the same order mostly gave the same
+    numbers to the bit, but not always (one repeat in several differed in one run, not yet
+    explained); another order, or another share of the runs, gives numbers that agree to
+    that rounding only."""
     L = fns.lanes
     seg = fns.empty()
     index = np.zeros(L, dtype=np.int64)
@@ -162,12 +174,14 @@ def run_lanes(
     count = 0
 
     def flush():
-        out = fns.reduce(ended, jnp.asarray(ended_index), [jnp.asarray(v) for v in ended_values])
+        out = fns.reduce(ended, jnp.array(ended_index), [jnp.array(v) for v in ended_values])
         out = jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], out)
         return ended_index[:count].copy(), [v[:count].copy() for v in ended_values], out
 
     while active.any():
-        seg = fns.step(seg, jnp.asarray(index), [jnp.asarray(v) for v in values], jnp.asarray(restart), jnp.asarray(~active))
+        # jnp.array copies: on the CPU jnp.asarray may alias the host array, and the
+        # program, dispatched asynchronously, would then read what this loop writes next
+        seg = fns.step(seg, jnp.array(index), [jnp.array(v) for v in values], jnp.array(restart), jnp.array(~active))
         restart[:] = False
         done = np.asarray(seg.done)
         for lane in np.flatnonzero(active & done):

@@ -11,9 +11,11 @@ figures (:mod:`quadguard.study.sweep.report`). See docs/sweeps.md.
   with copies of its last run, whose results are dropped), so every chunk has the
   same shapes and reuses one compiled program; JAX's persistent compilation cache
   (enabled by the CLI) carries it to the next process.
-* **Lanes.** An adaptive-step sweep's runs do not wait for each other: each worker keeps
-  a chunk's worth of them in flight and starts the next run in the lane of one that ended
-  (:mod:`quadguard.study.sweep.lanes`); a chunk is written once its last run has ended.
+* **Lanes (opt-in, ``--lanes``).** An adaptive-step sweep's runs need not wait for each
+  other: each worker keeps a chunk's worth of them in flight and starts the next run in
+  the lane of one that ended (:mod:`quadguard.study.sweep.lanes`); a chunk is written
+  once its last run has ended. Not the default: its results are not reproducible to the
+  bit (docs/sweeps.md, "Lanes").
 * **Resumable.** Rerunning the same command computes only the missing chunks; a
   different command on the same folder is refused.
 * **Dask.** ``--dask ADDRESS`` sends chunks to a ``dask.distributed`` scheduler;
@@ -48,7 +50,8 @@ MAX_AUTO_CHUNK = 1024
 #: lockstep, so a chunk costs as many steps as its slowest run, and past 8-16 lanes a wider
 #: batch saves little per lane on the CPU. Measured on the 2-core machine (docs/sweeps.md,
 #: "Chunk size"): 128 of make bench's 20-s paper runs computed in 26.0 s in chunks of 16,
-#: 26.7 s in chunks of 8 and 37.5 s in chunks of 64
+#: 26.7 s in chunks of 8 and 37.5 s in chunks of 64. It is also the number of lanes each
+#: worker keeps in flight with ``--lanes`` (docs/sweeps.md, "Lanes")
 LOCKSTEP_CHUNK = 16
 FORMAT_VERSION = 1
 
@@ -481,7 +484,7 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: int):
+def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: int, lanes: bool = False):
     """Compute ``chunks`` in this process, ``workers`` at a time, yielding each result as
     it finishes.
 
@@ -491,9 +494,9 @@ def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: in
     that many programs at once; XLA releases the GIL while a program runs. The
     program is compiled once, before the threads start, and shared by them.
 
-    An adaptive-step sweep's runs go through lanes instead (:func:`_lane_compute`).
+    With ``lanes``, an adaptive-step sweep's runs go through lanes instead (:func:`_lane_compute`).
     """
-    if lane_steps(_prepared_from_payload(payload)) is not None:
+    if lanes and lane_steps(_prepared_from_payload(payload)) is not None:
         yield from _lane_compute(payload, chunks, chunk_size, workers)
         return
     if workers <= 1 or len(chunks) <= 1:
@@ -561,18 +564,24 @@ def _compiled_lanes(payload: str, lanes: int):
     mask = np.zeros(lanes, dtype=bool)
     t0 = time.perf_counter()
     seg = fns.empty()
-    fns = dataclasses.replace(
-        fns, step=fns.step.lower(seg, index, values, mask, mask).compile(), reduce=fns.reduce.lower(seg, index, values).compile()
-    )
+    # the two programs compile side by side: XLA's compiler does not hold the GIL, and on
+    # two cores the pair takes the longer one's time, not the sum (docs/sweeps.md, "Lanes")
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="quadguard-compile") as pool:
+        step = pool.submit(lambda: fns.step.lower(seg, index, values, mask, mask).compile())
+        reduce = pool.submit(lambda: fns.reduce.lower(seg, index, values).compile())
+        fns = dataclasses.replace(fns, step=step.result(), reduce=reduce.result())
     slot.append((fns, time.perf_counter() - t0))
     return (*slot[0], True)
 
 
 def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int):
-    """Compute ``chunks`` through lanes (:mod:`quadguard.study.sweep.lanes`): their runs
-    form one queue, ``workers`` threads each keep ``chunk_size`` of them in flight, and a
-    chunk is yielded (as :func:`compute_chunk` returns it) once its last run has ended.
-    The programs are compiled once, before the threads start, and shared by them."""
+    """Compute ``chunks`` through lanes (:mod:`quadguard.study.sweep.lanes`): ``workers``
+    threads each take every ``workers``-th chunk and keep ``chunk_size`` of its runs in
+    flight, and a chunk is yielded (as :func:`compute_chunk` returns it) once its last run
+    has ended. The programs are compiled once, before the threads start, and shared by
+    them."""
     import queue
     import threading
 
@@ -581,29 +590,37 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
 
     prep = _prepared_from_payload(payload)
     fns, compile_s, compiled_here = _compiled_lanes(payload, chunk_size)
-    runs = np.concatenate([chunk_runs(c, chunk_size, prep.config.n) for c in chunks])
-    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, runs)]
-    taken = iter(range(runs.size))
-    lock = threading.Lock()
+    n_threads = max(1, min(workers, len(chunks)))
+    # each thread computes its own chunks (every n_threads-th), its runs in their order: a
+    # thread's sequence of segments and refills is then fixed by its runs, and so are their
+    # numbers (run_lanes' docstring), whatever the threads' timing
+    shares = []
+    for k in range(n_threads):
+        mine = np.concatenate([chunk_runs(c, chunk_size, prep.config.n) for c in chunks[k::n_threads]])
+        shares.append((mine, [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, mine)]))
 
-    def next_run():
-        with lock:
-            k = next(taken, None)
-        return None if k is None else (int(runs[k]), [v[k] for v in values])
+    def runs_of(k: int):
+        mine, values = shares[k]
+        taken = iter(range(mine.size))
+
+        def next_run():
+            j = next(taken, None)
+            return None if j is None else (int(mine[j]), [v[j] for v in values])
+
+        return next_run
 
     results: queue.Queue = queue.Queue()
 
-    def work():
+    def work(k: int):
         try:
-            for batch in run_lanes(fns, next_run):
+            for batch in run_lanes(fns, runs_of(k)):
                 results.put(("runs", batch))
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             results.put(("error", exc))
         finally:
             results.put(("done", None))
 
-    n_threads = max(1, min(workers, -(-runs.size // chunk_size)))
-    threads = [threading.Thread(target=work, name=f"quadguard-lanes-{k}", daemon=True) for k in range(n_threads)]
+    threads = [threading.Thread(target=work, args=(k,), name=f"quadguard-lanes-{k}", daemon=True) for k in range(n_threads)]
     t0 = time.perf_counter()
     for th in threads:
         th.start()
@@ -668,6 +685,7 @@ def run_sweep(
     chunk_size: int | None = None,
     dask: Any = None,
     workers: int | None = None,
+    lanes: bool = False,
     figures: bool = True,
     quiet: bool = True,
     max_chunks: int | None = None,
@@ -687,6 +705,12 @@ def run_sweep(
             core, :func:`available_cores`). Each holds a chunk's memory, so an
             automatic chunk size divides ``memory`` among them. Results do not depend
             on it.
+        lanes: compute an adaptive-step sweep's runs through lanes refilled as runs end
+            (:func:`_lane_compute`) instead of chunks in lockstep. Faster where the runs'
+            step counts spread, but a run's last bits then depend on the runs beside it,
+            and they were seen to differ between two invocations of the same command
+            (docs/sweeps.md, "Lanes"). Ignored with ``dask`` and for sweeps that
+            :func:`lane_steps` leaves in lockstep.
         figures: write the figures (the worst runs' from the series their chunks kept;
             a store without them simulates those runs again).
         quiet: no progress bar.
@@ -734,7 +758,7 @@ def run_sweep(
                         f"compiling the batched closed loop ({chunk_size} runs per chunk, "
                         f"{min(workers, len(missing))} at a time) ..."
                     )
-                    results = _local_compute(payload, missing, chunk_size, workers)
+                    results = _local_compute(payload, missing, chunk_size, workers, lanes)
                 else:
                     progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
                     results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
@@ -982,7 +1006,7 @@ def config_from_args(args) -> tuple[SweepConfig, dict[str, Any]]:
         observer_bandwidth=args.observer_bandwidth,
         max_steps=args.max_steps,
     )
-    return config, {"memory": args.memory, "chunk_size": args.chunk_size, "workers": args.workers}
+    return config, {"memory": args.memory, "chunk_size": args.chunk_size, "workers": args.workers, "lanes": args.lanes}
 
 
 def _cmd_sweep(args) -> int:
@@ -1013,6 +1037,7 @@ def _cmd_sweep(args) -> int:
         chunk_size=options["chunk_size"],
         dask=args.dask,
         workers=options["workers"],
+        lanes=options["lanes"],
         figures=not args.no_figures,
         quiet=args.quiet,
     )
@@ -1064,6 +1089,11 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--workers", type=int, default=None, metavar="K",
         help="chunks computed at once in this process (default: one per available core)",
+    )
+    p.add_argument(
+        "--lanes", action="store_true",
+        help="an adaptive-step sweep's runs in lanes refilled as runs end, not chunks in lockstep: "
+        "faster, but not reproducible to the bit (docs/sweeps.md, \"Lanes\")",
     )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
