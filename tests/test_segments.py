@@ -80,3 +80,10 @@ def test_the_segment_length_divides_the_step_budget():
     assert segment_steps(10_007) is None  # a prime: the sweep computes it in lockstep
     with pytest.raises(ValueError, match="multiple"):
         advance(_with_budget(paper(duration=1.0), 1001), _Hover(), None, 200)
+
+
+def test_lanes_and_dask_are_refused_together(tmp_path):
+    from quadguard.study.sweep.runner import SweepConfig, SweepError, run_sweep
+
+    with pytest.raises(SweepError, match="--lanes computes the runs in this process"):
+        run_sweep(SweepConfig(scenario_ref="paper", n=2, duration=0.5), tmp_path, lanes=True, dask="tcp://127.0.0.1:1")

@@ -709,7 +709,7 @@ def run_sweep(
             (:func:`_lane_compute`) instead of chunks in lockstep. Faster where the runs'
             step counts spread, but a run's last bits then depend on the runs beside it,
             and they were seen to differ between two invocations of the same command
-            (docs/sweeps.md, "Lanes"). Ignored with ``dask`` and for sweeps that
+            (docs/sweeps.md, "Lanes"). Not with ``dask``; ignored for sweeps that
             :func:`lane_steps` leaves in lockstep.
         figures: write the figures (the worst runs' from the series their chunks kept;
             a store without them simulates those runs again).
@@ -727,6 +727,8 @@ def run_sweep(
     prep = prepare(config)
     if workers is not None and dask is not None:
         raise SweepError("--workers sets how many chunks this process computes at once; with --dask the cluster's workers compute them: give one of the two")
+    if lanes and dask is not None:
+        raise SweepError("--lanes computes the runs in this process; with --dask the cluster computes whole chunks: give one of the two")
     if workers is None:
         workers = 1 if dask is not None else available_cores()
     elif not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
