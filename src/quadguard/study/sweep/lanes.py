@@ -133,10 +133,10 @@ def run_lanes(
     XLA's CPU code for a batch does not give every lane the same rounding (a run started
     one segment later differs by 1e-16 after 200 steps, which a stiff run grows to 1e-2;
     docs/sweeps.md, "Lanes"). The sequence here is fixed by the runs ``next_run`` gives
-    and their step counts, and the same runs in the same order mostly gave the same
-    numbers to the bit, but not always (one repeat in several differed in one run, not yet
-    explained); another order, or another share of the runs, gives numbers that agree to
-    that rounding only."""
+    and their step counts. In one thread the same runs in the same order gave the same
+    numbers to the bit; with two threads running the lane programs at once they did not,
+    for a cause not yet found (docs/sweeps.md, "Lanes"). Another order, or another share
+    of the runs, gives numbers that agree to that rounding only."""
     L = fns.lanes
     seg = fns.empty()
     index = np.zeros(L, dtype=np.int64)
