@@ -324,9 +324,9 @@ def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
 @pytest.mark.study
 def test_lanes_compute_every_run_once_with_the_lockstep_numbers(reference, tmp_path):
     """``--lanes``: the runs go through two lanes per thread, refilled as runs end. Every
-    run is computed once, into its own chunk, and the runs that take the same steps as in
+    run is computed once, into its own chunk, the runs that take the same steps as in
     lockstep have its numbers to the batch's rounding (the stiff ones may end otherwise:
-    docs/sweeps.md, "Lanes")."""
+    docs/sweeps.md, "Lanes"), and the same command again gives the same table."""
     ref_out, _ = reference
     outcome = run_sweep(CONFIG, tmp_path / "lanes", chunk_size=CHUNK, workers=2, lanes=True, figures=False)
     assert outcome.computed_chunks == list(range(CONFIG.n // CHUNK))
@@ -336,6 +336,9 @@ def test_lanes_compute_every_run_once_with_the_lockstep_numbers(reference, tmp_p
     assert same.sum() >= CONFIG.n // 2
     for name in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "peak_thrust", "duration_s"):
         np.testing.assert_allclose(np.asarray(lanes[name])[same], np.asarray(lock[name])[same], rtol=1e-4, err_msg=name)
+    # the same command again: the same table to the bit, whatever the threads' timing
+    run_sweep(CONFIG, tmp_path / "again", chunk_size=CHUNK, workers=2, lanes=True, figures=False)
+    assert read_runs(tmp_path / "again") == lanes
 
 
 @pytest.mark.slow

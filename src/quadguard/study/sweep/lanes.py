@@ -20,7 +20,8 @@ The runs that have ended are reduced to their metrics
 second program.
 
 Opt-in (``quadguard sweep --lanes``), not the default: a run's last bits depend on the
-runs beside it (:func:`run_lanes`), so a repeated sweep is not guaranteed the same table.
+runs beside it (:func:`run_lanes`), so the table depends on ``--workers`` (the same
+command gives the same table).
 """
 
 from __future__ import annotations
@@ -133,10 +134,9 @@ def run_lanes(
     XLA's CPU code for a batch does not give every lane the same rounding (a run started
     one segment later differs by 1e-16 after 200 steps, which a stiff run grows to 1e-2;
     docs/sweeps.md, "Lanes"). The sequence here is fixed by the runs ``next_run`` gives
-    and their step counts. In one thread the same runs in the same order gave the same
-    numbers to the bit; with two threads running the lane programs at once they did not,
-    for a cause not yet found (docs/sweeps.md, "Lanes"). Another order, or another share
-    of the runs, gives numbers that agree to that rounding only."""
+    and their step counts, so the same runs in the same order give the same numbers to the
+    bit; another order, or another share of the runs, gives numbers that agree to that
+    rounding only."""
     L = fns.lanes
     seg = fns.empty()
     index = np.zeros(L, dtype=np.int64)
@@ -179,9 +179,12 @@ def run_lanes(
         return ended_index[:count].copy(), [v[:count].copy() for v in ended_values], out
 
     while active.any():
-        # jnp.array copies: on the CPU jnp.asarray may alias the host array, and the
-        # program, dispatched asynchronously, would then read what this loop writes next
+        # the program runs asynchronously and may read its host inputs while it runs (on
+        # the CPU even jnp.array does not copy them at once): it must be done before this
+        # loop writes them again. Without the wait, two threads' repeats of one sweep
+        # differed in a few runs (docs/sweeps.md, "Lanes")
         seg = fns.step(seg, jnp.array(index), [jnp.array(v) for v in values], jnp.array(restart), jnp.array(~active))
+        jax.block_until_ready(seg)
         restart[:] = False
         done = np.asarray(seg.done)
         for lane in np.flatnonzero(active & done):

@@ -14,8 +14,8 @@ figures (:mod:`quadguard.study.sweep.report`). See docs/sweeps.md.
 * **Lanes (opt-in, ``--lanes``).** An adaptive-step sweep's runs need not wait for each
   other: each worker keeps a chunk's worth of them in flight and starts the next run in
   the lane of one that ended (:mod:`quadguard.study.sweep.lanes`); a chunk is written
-  once its last run has ended. Not the default: its results are not reproducible to the
-  bit (docs/sweeps.md, "Lanes").
+  once its last run has ended. Not the default: its table depends on ``--workers``
+  (docs/sweeps.md, "Lanes").
 * **Resumable.** Rerunning the same command computes only the missing chunks; a
   different command on the same folder is refused.
 * **Dask.** ``--dask ADDRESS`` sends chunks to a ``dask.distributed`` scheduler;
@@ -708,8 +708,8 @@ def run_sweep(
         lanes: compute an adaptive-step sweep's runs through lanes refilled as runs end
             (:func:`_lane_compute`) instead of chunks in lockstep. Faster where the runs'
             step counts spread, but a run's last bits then depend on the runs beside it,
-            and they were seen to differ between two invocations of the same command
-            (docs/sweeps.md, "Lanes"). Not with ``dask``; ignored for sweeps that
+            so the table depends on ``workers`` (the same call gives the same table;
+            docs/sweeps.md, "Lanes"). Not with ``dask``; ignored for sweeps that
             :func:`lane_steps` leaves in lockstep.
         figures: write the figures (the worst runs' from the series their chunks kept;
             a store without them simulates those runs again).
@@ -1095,7 +1095,7 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--lanes", action="store_true",
         help="an adaptive-step sweep's runs in lanes refilled as runs end, not chunks in lockstep: "
-        "faster, but not reproducible to the bit (docs/sweeps.md, \"Lanes\")",
+        "faster, but the table then depends on --workers (docs/sweeps.md, \"Lanes\")",
     )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
