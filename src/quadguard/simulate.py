@@ -358,9 +358,8 @@ class Segment(eqx.Module):
 
     t: Scalar  # where the run stands
     x: Array  # its flat state there
-    dt: Scalar  # the step diffrax proposes next
     solver_state: PyTree
-    controller_state: PyTree
+    controller_state: PyTree  # (the PID controller's, the step it proposes next)
     ts: Array  # the saves so far, as solve's (n + 1,): +inf where not yet saved
     xs: Array
     saved: Array  # how many grid points are saved
@@ -385,7 +384,6 @@ def start(scenario: Scenario, controller: AbstractController) -> Segment:
     return Segment(
         t=jnp.zeros(()),
         x=problem.x0,
-        dt=jnp.asarray(tnext),
         solver_state=problem.solver.init(terms, 0.0, tnext, problem.x0, args),
         controller_state=jax.tree_util.tree_map(jnp.asarray, ctrl_state),
         ts=jnp.full(n + 1, jnp.inf),
@@ -412,7 +410,7 @@ def advance(scenario: Scenario, controller: AbstractController, seg: Segment, st
     # the grid points already saved are saved again at t0 (diffrax saves only within
     # [t0, t1]) and dropped below
     sol = _diffeqsolve(
-        problem, scenario, controller, t0=t0, dt0=seg.dt, y0=seg.x,
+        problem, scenario, controller, t0=t0, dt0=seg.controller_state[1], y0=seg.x,
         saveat=diffrax.SaveAt(ts=jnp.maximum(problem.ts, t0), t1=True, solver_state=True, controller_state=True),
         max_steps=steps, solver_state=seg.solver_state, controller_state=seg.controller_state, made_jump=False,
     )
@@ -430,7 +428,6 @@ def advance(scenario: Scenario, controller: AbstractController, seg: Segment, st
     nxt = Segment(
         t=sol.ts[end],
         x=sol.ys[end],
-        dt=sol.controller_state[1],
         solver_state=sol.solver_state,
         controller_state=sol.controller_state,
         ts=ts,

@@ -39,10 +39,8 @@ from quadguard.control.base import AbstractController
 from quadguard.scenario.spec import Scenario
 from quadguard.simulate import advance, finish, start
 from quadguard.study.sweep.batch import initial_margins, reduce_solution
-from quadguard.study.sweep.params import VarySpec, apply_all, with_run_noise
+from quadguard.study.sweep.params import VarySpec, apply_all, sample, with_run_noise
 
-#: runs in flight at once in one program (one program per core)
-LANES = 16
 #: the longest segment, in solver steps, between two refills. A run that ends wastes the
 #: rest of its segment; a shorter one costs a host round trip per segment (measured in
 #: docs/sweeps.md, "Lanes")
@@ -70,8 +68,8 @@ class LaneFns:
     ``restart`` afresh on their run (``run_index``, ``values``), marks ``idle`` lanes
     ended, and advances every other lane by ``steps`` solver steps.
     ``reduce(seg, run_index, values) -> metrics``: the metrics of ended runs.
-    ``empty()``: a new batch of lanes to start from (every lane to be restarted; new each
-    time, since ``step`` donates its input)."""
+    ``empty()``: a new batch of lanes, to start from (every lane to be restarted) or to
+    collect ended runs in (new each time: :func:`_put` donates it)."""
 
     step: Callable
     reduce: Callable
@@ -100,7 +98,7 @@ def make_lane_fns(
 
     index = jnp.zeros(lanes, dtype=jnp.int64)
     shape = jax.eval_shape(
-        lambda i, v: jax.vmap(lambda i, v: start(scenario(i, v), controller))(i, v), index, _zero_values(base, specs, lanes)
+        lambda i, v: jax.vmap(lambda i, v: start(scenario(i, v), controller))(i, v), index, example_values(specs, lanes)
     )
 
     def empty():
@@ -115,10 +113,9 @@ def make_lane_fns(
     )
 
 
-def _zero_values(base, specs, lanes):
-    from quadguard.study.sweep.params import sample
-
-    return [jnp.asarray(v) for v in sample(list(specs), 0, np.zeros(lanes, dtype=np.int64))]
+def example_values(specs: tuple[VarySpec, ...], lanes: int) -> list[np.ndarray]:
+    """Drawn values of the programs' shapes (run 0's, in every lane)."""
+    return [np.asarray(v) for v in sample(list(specs), 0, np.zeros(lanes, dtype=np.int64))]
 
 
 def run_lanes(

@@ -550,8 +550,7 @@ def _compiled_lanes(payload: str, lanes: int):
     """The lane programs of one sweep, compiled once per process: ``(fns, compile_s,
     compiled_now)``, ``fns`` a :class:`~quadguard.study.sweep.lanes.LaneFns` whose
     ``step`` and ``reduce`` are the compiled programs."""
-    from quadguard.study.sweep.lanes import make_lane_fns
-    from quadguard.study.sweep.params import sample
+    from quadguard.study.sweep.lanes import example_values, make_lane_fns
 
     prep = _prepared_from_payload(payload)
     steps = lane_steps(prep)
@@ -560,7 +559,7 @@ def _compiled_lanes(payload: str, lanes: int):
         return (*slot[0], False)
     fns = make_lane_fns(prep.scenario, prep.controller, prep.specs, lanes, steps)
     index = np.zeros(lanes, dtype=np.int64)
-    values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, index)]
+    values = example_values(prep.specs, lanes)
     mask = np.zeros(lanes, dtype=bool)
     t0 = time.perf_counter()
     seg = fns.empty()
@@ -633,16 +632,17 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
             continue
         if kind == "error":
             raise item
-        index, _, out = item
+        index, values, out = item
         for j, i in enumerate(index):
             c = int(i) // chunk_size
-            pending[c][int(i)] = {k: v[j] for k, v in out.items()}
+            pending[c][int(i)] = ([v[j] for v in values], {k: v[j] for k, v in out.items()})
             members = chunk_runs(c, chunk_size, prep.config.n)
             if len(pending[c]) < members.size:
                 continue
-            rows = pending.pop(c)
-            metrics = {k: np.stack([rows[int(r)][k] for r in members]) for k in rows[int(members[0])]}
-            chunk_values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, members)]
+            rows = [pending[c].pop(int(r)) for r in members]
+            del pending[c]
+            chunk_values = [np.stack([v[k] for v, _ in rows]) for k in range(len(rows[0][0]))]
+            metrics = {k: np.stack([m[k] for _, m in rows]) for k in rows[0][1]}
             yield {
                 "chunk": c,
                 "table": chunk_table(prep, members, chunk_values, metrics),
