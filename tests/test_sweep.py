@@ -91,7 +91,7 @@ def cache_dir(tmp_path_factory):
 def reference(tmp_path_factory):
     """The sweep, computed in this process without interruption."""
     out = tmp_path_factory.mktemp("sweep-ref")
-    outcome = run_sweep(CONFIG, out, chunk_size=CHUNK, workers=2, figures=True)  # two chunks at a time
+    outcome = run_sweep(CONFIG, out, chunk_size=CHUNK, workers=2, figures=True)  # in lanes (the default), two threads
     return out, outcome
 
 
@@ -308,8 +308,9 @@ def test_a_small_sweep_end_to_end_keeps_each_runs_series(tmp_path):
 @pytest.mark.slow
 @pytest.mark.study  # moved out of the default suite to keep it under 15 min (README, make test-studies)
 def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
-    """The reference sweep ran two chunks at once (threads sharing one compiled
-    program); one at a time gives the same table to the bit, and compiles nothing."""
+    """The reference sweep ran on two threads (sharing one compiled program); one thread
+    gives the same table to the bit, and compiles nothing: the streams, not the threads,
+    fix each run's neighbours in its lanes."""
     ref_out, _ = reference
     serial = run_sweep(CONFIG, tmp_path / "serial", chunk_size=CHUNK, workers=1, figures=False)
     assert serial.compile_events == []  # the reference's program, from this process's memo
@@ -320,25 +321,44 @@ def test_chunks_computed_two_at_a_time_equal_one_at_a_time(reference, tmp_path):
         run_sweep(CONFIG, tmp_path / "bad", chunk_size=CHUNK, workers=2, dask="tcp://127.0.0.1:1")
 
 
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory):
+    """The sweep in chunks in lockstep (``--lockstep``), the schedule of ``--dask``."""
+    out = tmp_path_factory.mktemp("sweep-lockstep")
+    run_sweep(CONFIG, out, chunk_size=CHUNK, workers=2, lanes=False, figures=False)
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.study
-def test_lanes_compute_every_run_once_with_the_lockstep_numbers(reference, tmp_path):
-    """``--lanes``: the runs go through two lanes per thread, refilled as runs end. Every
-    run is computed once, into its own chunk, the runs that take the same steps as in
-    lockstep have its numbers to the batch's rounding (the stiff ones may end otherwise:
-    docs/sweeps.md, "Lanes"), and the same command again gives the same table."""
-    ref_out, _ = reference
-    outcome = run_sweep(CONFIG, tmp_path / "lanes", chunk_size=CHUNK, workers=2, lanes=True, figures=False)
+def test_lanes_compute_every_run_once_with_the_lockstep_numbers(reference, lockstep, tmp_path):
+    """The reference sweep went through lanes (the default): two lanes per stream,
+    refilled as runs end. Every run was computed once, into its own chunk; the runs that
+    take the same steps as in lockstep have its numbers to the batch's rounding (the stiff
+    ones may end otherwise: docs/sweeps.md, "Lanes"); and a sweep stopped part-way and
+    resumed, which computes a stream with stored chunks again for its neighbours' sake,
+    gives the uninterrupted table to the bit."""
+    ref_out, outcome = reference
+    assert json.loads((ref_out / "manifest.json").read_text())["schedule"] == "lanes"
+    assert json.loads((lockstep / "manifest.json").read_text())["schedule"] == "lockstep"
     assert outcome.computed_chunks == list(range(CONFIG.n // CHUNK))
-    lanes, lock = read_runs(tmp_path / "lanes"), read_runs(ref_out)
+    lanes, lock = read_runs(ref_out), read_runs(lockstep)
     assert lanes["run"] == list(range(CONFIG.n))
     same = np.asarray(lanes["num_steps"]) == np.asarray(lock["num_steps"])
     assert same.sum() >= CONFIG.n // 2
     for name in ("min_safety_margin", "min_upper_margin", "min_lower_margin", "peak_thrust", "duration_s"):
         np.testing.assert_allclose(np.asarray(lanes[name])[same], np.asarray(lock[name])[same], rtol=1e-4, err_msg=name)
-    # the same command again: the same table to the bit, whatever the threads' timing
-    run_sweep(CONFIG, tmp_path / "again", chunk_size=CHUNK, workers=2, lanes=True, figures=False)
-    assert read_runs(tmp_path / "again") == lanes
+    # stopped after 3 of the 10 chunks (streams 0-2 of 8 computed, chunks 8 and 9 of
+    # streams 0 and 1 not written), then resumed
+    part = run_sweep(CONFIG, tmp_path / "part", chunk_size=CHUNK, workers=2, figures=False, max_chunks=3)
+    assert part.computed_chunks == [0, 1, 2] and part.report is None
+    resumed = run_sweep(CONFIG, tmp_path / "part", chunk_size=CHUNK, workers=2, figures=False)
+    assert resumed.computed_chunks == list(range(3, 10))
+    assert read_runs(tmp_path / "part") == lanes
+    # a store keeps its schedule: the other one is refused while chunks are missing
+    run_sweep(CONFIG, tmp_path / "mixed", chunk_size=CHUNK, workers=2, figures=False, max_chunks=1)
+    with pytest.raises(SweepError, match="was started in lanes, and --lockstep would compute"):
+        run_sweep(CONFIG, tmp_path / "mixed", chunk_size=CHUNK, lanes=False, figures=False)
 
 
 @pytest.mark.slow
@@ -488,9 +508,10 @@ def test_a_lock_dies_with_its_holder(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.study
-def test_dask_local_cluster_matches_in_process(reference, cache_dir, tmp_path, monkeypatch):
+def test_dask_local_cluster_matches_in_process(lockstep, cache_dir, tmp_path, monkeypatch):
+    """Dask computes whole chunks in lockstep: its table is ``--lockstep``'s to the bit."""
     distributed = pytest.importorskip("dask.distributed")
-    ref_out, _ = reference
+    ref_out = lockstep
     monkeypatch.setenv("QUADGUARD_CACHE_DIR", str(cache_dir))  # inherited by the workers
     with distributed.LocalCluster(
         n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None

@@ -11,10 +11,12 @@ figures (:mod:`quadguard.study.sweep.report`). See docs/sweeps.md.
   with copies of its last run, whose results are dropped), so every chunk has the
   same shapes and reuses one compiled program; JAX's persistent compilation cache
   (enabled by the CLI) carries it to the next process.
-* **Lanes (opt-in, ``--lanes``).** An adaptive-step sweep's runs need not wait for each
-  other: each worker keeps a chunk's worth of them in flight and starts the next run in
-  the lane of one that ended (:mod:`quadguard.study.sweep.lanes`); a chunk is written
-  once its last run has ended. Not the default: its table depends on ``--workers``
+* **Lanes (the default for adaptive-step sweeps; ``--lockstep`` to turn them off).** An
+  adaptive-step sweep's runs need not wait for each other: the chunks are dealt to
+  :data:`LANE_STREAMS` streams, each thread keeps a stream's chunk's worth of runs in
+  flight and starts the next run in the lane of one that ended
+  (:mod:`quadguard.study.sweep.lanes`); a chunk is written once its last run has ended.
+  The streams fix each run's neighbours, so the table does not depend on ``--workers``
   (docs/sweeps.md, "Lanes").
 * **Resumable.** Rerunning the same command computes only the missing chunks; a
   different command on the same folder is refused.
@@ -51,7 +53,7 @@ MAX_AUTO_CHUNK = 1024
 #: batch saves little per lane on the CPU. Measured on the 2-core machine (docs/sweeps.md,
 #: "Chunk size"): 128 of make bench's 20-s paper runs computed in 26.0 s in chunks of 16,
 #: 26.7 s in chunks of 8 and 37.5 s in chunks of 64. It is also the number of lanes each
-#: worker keeps in flight with ``--lanes`` (docs/sweeps.md, "Lanes")
+#: stream keeps in flight in lanes (docs/sweeps.md, "Lanes")
 LOCKSTEP_CHUNK = 16
 FORMAT_VERSION = 1
 
@@ -575,12 +577,35 @@ def _compiled_lanes(payload: str, lanes: int):
     return (*slot[0], True)
 
 
+#: the streams of a lane sweep. Chunk ``c`` is computed in stream ``c % S``, each stream
+#: one queue of runs through its own lanes, and the threads share out whole streams. A run's
+#: last bits depend on the runs beside it in its lanes (:func:`~quadguard.study.sweep.lanes.run_lanes`),
+#: and the streams fix those, so the table does not depend on ``--workers``. Eight keep up
+#: to eight cores busy; on the 2-core machine they cost about 6% against two, in each
+#: stream's tail as its last runs end (docs/sweeps.md, "Lanes")
+LANE_STREAMS = 8
+
+
+def lane_streams(n_chunks: int) -> int:
+    """The number of streams of a lane sweep of ``n_chunks`` chunks (:data:`LANE_STREAMS`)."""
+    return max(1, min(LANE_STREAMS, n_chunks))
+
+
+def stream_chunks(k: int, n_chunks: int) -> list[int]:
+    """The chunks of stream ``k``, in the order its runs enter the lanes."""
+    return list(range(k, n_chunks, lane_streams(n_chunks)))
+
+
 def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int):
-    """Compute ``chunks`` through lanes (:mod:`quadguard.study.sweep.lanes`): ``workers``
-    threads each take every ``workers``-th chunk and keep ``chunk_size`` of its runs in
-    flight, and a chunk is yielded (as :func:`compute_chunk` returns it) once its last run
-    has ended. The programs are compiled once, before the threads start, and shared by
-    them."""
+    """Compute ``chunks`` through lanes (:mod:`quadguard.study.sweep.lanes`), in streams
+    (:data:`LANE_STREAMS`): ``workers`` threads each take the next stream that holds one of
+    ``chunks`` and keep ``chunk_size`` of its runs in flight, and a chunk is yielded (as
+    :func:`compute_chunk` returns it) once its last run has ended.
+
+    A stream is always computed whole, also where some of its chunks are already stored
+    (a resumed sweep): its runs then meet the same neighbours as in an uninterrupted sweep,
+    so the chunks written now are the ones it would have written. Only ``chunks`` are
+    yielded. The programs are compiled once, before the threads start, and shared by them."""
     import queue
     import threading
 
@@ -589,17 +614,21 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
 
     prep = _prepared_from_payload(payload)
     fns, compile_s, compiled_here = _compiled_lanes(payload, chunk_size)
-    n_threads = max(1, min(workers, len(chunks)))
-    # each thread computes its own chunks (every n_threads-th), its runs in their order: a
-    # thread's sequence of segments and refills is then fixed by its runs, and so are their
-    # numbers (run_lanes' docstring), whatever the threads' timing
-    shares = []
-    for k in range(n_threads):
-        mine = np.concatenate([chunk_runs(c, chunk_size, prep.config.n) for c in chunks[k::n_threads]])
-        shares.append((mine, [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, mine)]))
+    n_chunks = -(-prep.config.n // chunk_size)
+    wanted = set(chunks)
+    S = lane_streams(n_chunks)
+    streams: queue.SimpleQueue = queue.SimpleQueue()
+    n_streams = 0
+    for k in sorted({c % S for c in chunks}):
+        streams.put(k)
+        n_streams += 1
+    n_threads = max(1, min(workers, n_streams))
 
     def runs_of(k: int):
-        mine, values = shares[k]
+        # the stream's runs in their order: its sequence of segments and refills is then
+        # fixed by its runs (run_lanes' docstring), whatever thread computes it and when
+        mine = np.concatenate([chunk_runs(c, chunk_size, prep.config.n) for c in stream_chunks(k, n_chunks)])
+        values = [np.asarray(v) for v in sample(list(prep.specs), prep.config.seed, mine)]
         taken = iter(range(mine.size))
 
         def next_run():
@@ -610,20 +639,25 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
 
     results: queue.Queue = queue.Queue()
 
-    def work(k: int):
+    def work():
         try:
-            for batch in run_lanes(fns, runs_of(k)):
-                results.put(("runs", batch))
+            while True:
+                try:
+                    k = streams.get_nowait()
+                except queue.Empty:
+                    return
+                for batch in run_lanes(fns, runs_of(k)):
+                    results.put(("runs", batch))
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             results.put(("error", exc))
         finally:
             results.put(("done", None))
 
-    threads = [threading.Thread(target=work, args=(k,), name=f"quadguard-lanes-{k}", daemon=True) for k in range(n_threads)]
+    threads = [threading.Thread(target=work, name=f"quadguard-lanes-{k}", daemon=True) for k in range(n_threads)]
     t0 = time.perf_counter()
     for th in threads:
         th.start()
-    pending: dict[int, dict[int, dict]] = {c: {} for c in chunks}
+    pending: dict[int, dict[int, tuple]] = {c: {} for c in chunks}
     running = n_threads
     while running:
         kind, item = results.get()
@@ -635,6 +669,8 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
         index, values, out = item
         for j, i in enumerate(index):
             c = int(i) // chunk_size
+            if c not in wanted:  # stored already: computed again only for its neighbours' sake
+                continue
             pending[c][int(i)] = ([v[j] for v in values], {k: v[j] for k, v in out.items()})
             members = chunk_runs(c, chunk_size, prep.config.n)
             if len(pending[c]) < members.size:
@@ -685,7 +721,7 @@ def run_sweep(
     chunk_size: int | None = None,
     dask: Any = None,
     workers: int | None = None,
-    lanes: bool = False,
+    lanes: bool | None = None,
     figures: bool = True,
     quiet: bool = True,
     max_chunks: int | None = None,
@@ -701,17 +737,22 @@ def run_sweep(
         chunk_size: runs per chunk (overrides ``memory``).
         dask: a scheduler address (``"tcp://host:8786"``) or a
             ``dask.distributed.Client``; ``None`` computes in this process.
-        workers: chunks computed at once in this process (``None``: one per available
-            core, :func:`available_cores`). Each holds a chunk's memory, so an
-            automatic chunk size divides ``memory`` among them. Results do not depend
-            on it.
-        lanes: compute an adaptive-step sweep's runs through lanes refilled as runs end
-            (:func:`_lane_compute`) instead of chunks in lockstep. Faster where the runs'
-            step counts spread, but a run's last bits then depend on the runs beside it,
-            so the table depends on ``workers`` (the same call gives the same table;
-            docs/sweeps.md, "Lanes"). Not with ``dask``; ignored for sweeps that
-            :func:`lane_steps` leaves in lockstep.
-        figures: write the figures (the worst runs' from the series their chunks kept;
+        workers: threads computing in this process (``None``: one per available core,
+            :func:`available_cores`). Results do not depend on it.
+        lanes: the schedule of an adaptive-step sweep computed in this process.
+            ``None`` (the default) or ``True``: its runs go through lanes refilled as
+            runs end, in :data:`LANE_STREAMS` streams (:func:`_lane_compute`); each
+            thread holds a stream's lanes and a batch of ended runs, two chunks' worth,
+            so the automatic chunk size takes half of ``memory``. ``False``: chunks in
+            lockstep, each thread holding one chunk (so the automatic chunk size divides
+            ``memory`` among the workers), the schedule of ``dask``, whose tables it
+            reproduces to the bit. The two schedules agree to the batch's rounding, not
+            to the bit (docs/sweeps.md, "Lanes"). Sweeps that :func:`lane_steps` leaves
+            in lockstep (sampled-data control, a step budget with no divisor near 200)
+            are computed in lockstep either way. A resumed store keeps the schedule it
+            was started with (``manifest.json``'s ``schedule``); asking for the other
+            one is refused.
+    figures: write the figures (the worst runs' from the series their chunks kept;
             a store without them simulates those runs again).
         quiet: no progress bar.
         max_chunks: stop after computing this many chunks (for tests and for
@@ -733,10 +774,15 @@ def run_sweep(
         workers = 1 if dask is not None else available_cores()
     elif not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
         raise SweepError(f"--workers must be a whole number >= 1; got {workers!r}")
+    asked = "lockstep" if (lanes is False or dask is not None or lane_steps(prep) is None) else "lanes"
     if chunk_size is None:
         mem = parse_memory(memory) if isinstance(memory, str) else int(memory)
-        # each worker holds one chunk; and with several workers, at least one chunk each
-        chunk_size = min(chunk_size_for(prep, mem // workers), -(-prep.config.n // workers))
+        if asked == "lanes":
+            # a thread's lanes and its batch of ended runs: two chunks, whatever --workers
+            chunk_size = chunk_size_for(prep, mem // 2)
+        else:
+            # each worker holds one chunk; and with several workers, at least one chunk each
+            chunk_size = min(chunk_size_for(prep, mem // workers), -(-prep.config.n // workers))
     elif not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise SweepError(f"--chunk-size must be a whole number >= 1; got {chunk_size!r}")
     store = Store.open(Path(out), prep.identity, prep.identity_hash, chunk_size)
@@ -745,6 +791,18 @@ def run_sweep(
             store.update_manifest(scenario_ref=config.scenario_ref, parameter_columns=prep.parameter_columns)
         chunk_size = store.chunk_size
         missing = store.missing_chunks()
+        schedule = store.manifest.get("schedule")
+        if schedule is None:
+            # a new store; or one written before the schedule was recorded, in lockstep
+            schedule = asked if len(missing) == store.n_chunks else "lockstep"
+            store.update_manifest(schedule=schedule)
+        elif schedule != asked and missing and (lanes is not None or dask is not None):
+            how = "--dask" if dask is not None else ("--lanes" if lanes else "--lockstep")
+            keep = "--lanes (the default), without --dask" if schedule == "lanes" else "--lockstep"
+            raise SweepError(
+                f"{out} was started {'in lanes' if schedule == 'lanes' else 'in lockstep'}, and {how} would "
+                f"compute its other chunks the other way: resume it with {keep}, or choose another --out folder"
+            )
         if max_chunks is not None:
             missing = missing[:max_chunks]
         done_runs = prep.config.n - sum(len(store.chunk_runs(c)) for c in store.missing_chunks())
@@ -760,7 +818,7 @@ def run_sweep(
                         f"compiling the batched closed loop ({chunk_size} runs per chunk, "
                         f"{min(workers, len(missing))} at a time) ..."
                     )
-                    results = _local_compute(payload, missing, chunk_size, workers, lanes)
+                    results = _local_compute(payload, missing, chunk_size, workers, schedule == "lanes")
                 else:
                     progress.note(f"sending {len(missing)} chunks to the Dask cluster ...")
                     results = _dask_submit(dask, payload, missing, chunk_size, prep.identity_hash[:12])
@@ -1090,12 +1148,17 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument(
         "--workers", type=int, default=None, metavar="K",
-        help="chunks computed at once in this process (default: one per available core)",
+        help="threads computing in this process (default: one per available core); the results do not depend on it",
     )
-    p.add_argument(
-        "--lanes", action="store_true",
-        help="an adaptive-step sweep's runs in lanes refilled as runs end, not chunks in lockstep: "
-        "faster, but the table then depends on --workers (docs/sweeps.md, \"Lanes\")",
+    schedule = p.add_mutually_exclusive_group()
+    schedule.add_argument(
+        "--lanes", dest="lanes", action="store_const", const=True, default=None,
+        help="(the default) an adaptive-step sweep's runs in lanes refilled as runs end, in fixed streams "
+        "(docs/sweeps.md, \"Lanes\")",
+    )
+    schedule.add_argument(
+        "--lockstep", dest="lanes", action="store_const", const=False,
+        help="chunks in lockstep instead of lanes: slower where step counts spread, and the table is --dask's to the bit",
     )
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786")
     p.add_argument("--rerun", type=int, default=None, metavar="I", help="re-run run I alone with full outputs")
