@@ -23,7 +23,9 @@ with ``h_s = d alpha_v/ds``, ``H_p = d alpha_v/dp`` and ``H_a = -d alpha_v/dp_a`
 then the attitude extraction and adaptive attitude loop of :mod:`quadguard.control.attitude`.
 
 Every partial derivative is automatic: ``g_s, G_2, -G_1`` are ``jax.grad`` of V_p;
-``h_s, H_p, -H_a`` are ``jax.jacfwd`` of ``alpha_v``; the estimate terms
+``h_s``, ``-H_a`` and ``H_p pdot`` are forward-mode derivatives (``jax.jvp``) of
+``alpha_v``, pushed along ``s``, each attacker coordinate and ``pdot`` at once (the law
+uses ``H_p`` only in ``H_p pdot``, so its other columns are never formed); the estimate terms
 ``(d alpha_v/d What) What' + (d alpha_v/d deltahat) deltahat'`` are one ``jax.jvp``
 of ``alpha_v`` along ``(What', deltahat')`` - the exact contraction, without
 materialising the 3 x n x 3 Jacobian.
@@ -632,14 +634,27 @@ class CompositeBarrier(AbstractController):
             sf = self.stabilising_function(knowledge, s_, p_, pa_, W_, dh_, vo_, vp_, *g_)
             return (sf.alpha_v, sf.sigma), sf
 
-        # Appendix B: h_s, H_p, H_a by forward-mode Jacobians of alpha_v; the same of
-        # the path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a).
-        ((h_s, H_p, dalpha_dpa), (sig_s, sig_p, sig_pa)), sf = jax.jacfwd(
-            ref_fn, argnums=(0, 1, 2), has_aux=True
-        )(s, p, p_a, W_hat, delta_hat, v_obs, v_pred, *gov_args)
+        # Appendix B: h_s and H_a by forward-mode derivatives of alpha_v, and the same of the
+        # path-speed reference sigma (v_d(s, d_a) as printed: sigma_p = v_d,da e_a). Of
+        # d alpha_v/dp the law needs only H_p pdot (and of d sigma/dp only sigma_p pdot):
+        # one directional derivative along pdot = v, pushed forward with the others, two
+        # tangents fewer than the whole Jacobian (a quarter of its cost; H_p itself is
+        # taken only for its diagnostic signal, which the integration does not compute)
+        rest = (W_hat, delta_hat, v_obs, v_pred, *gov_args)
+
+        def push(ds, dp, dpa):
+            return jax.jvp(lambda s_, p_, pa_: ref_fn(s_, p_, pa_, *rest), (s, p, p_a), (ds, dp, dpa), has_aux=True)
+
         n_att = p_a.shape[0]
-        H_a = -dalpha_dpa  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
-        alpha_v, sigma = sf.alpha_v, sf.sigma
+        k = 3 * n_att  # tangents: s, each coordinate of each attacker's position, then (0, v, 0)
+        basis_s = jnp.zeros(k + 2).at[0].set(1.0)
+        basis_p = jnp.zeros((k + 2, 3)).at[-1].set(v)
+        basis_pa = jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), jnp.zeros((1, k))]).reshape(k + 2, n_att, 3)
+        (alpha_v, sigma), (d_alpha, d_sigma), sf = jax.vmap(push, out_axes=(None, 0, None))(basis_s, basis_p, basis_pa)
+        h_s, sig_s = d_alpha[0], d_sigma[0]
+        H_a = -d_alpha[1:-1].T.reshape(3, n_att, 3)  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
+        sig_pa = d_sigma[1:-1].reshape(n_att, 3)
+        Hp_v, sigp_v = d_alpha[-1], d_sigma[-1]  # H_p v, sigma_p v
 
         E_a = p - p_a
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
@@ -695,7 +710,7 @@ class CompositeBarrier(AbstractController):
             + k_p * sf.G_2
             + g * E_Z
             - h_s * sigma
-            - H_p @ v
+            - Hp_v
             - dalpha_estimates
             + H_a_flat @ va_hat.ravel()
             + robust_a
@@ -710,7 +725,7 @@ class CompositeBarrier(AbstractController):
         sddot = (
             -gains.K_s * z_s
             + sig_s * sdot
-            + sig_p @ v
+            + sigp_v
             - k_p * sf.g_s
             + z_v @ h_s
             + _pairs(sig_pa, va_hat)
@@ -743,7 +758,7 @@ class CompositeBarrier(AbstractController):
             "g_s": sf.g_s,
             "G_1_norm": jnp.linalg.norm(sf.G_1, axis=-1),
             "G_2_norm": jnp.linalg.norm(sf.G_2),
-            "H_p_norm": jnp.linalg.norm(H_p),
+            "H_p_norm": jnp.linalg.norm(jax.jacfwd(lambda p_: ref_fn(s, p_, p_a, *rest)[0][0])(p)),
             "alpha_v_norm": jnp.linalg.norm(alpha_v),
             "z_v_norm": jnp.linalg.norm(z_v),
             "z_s": z_s,
