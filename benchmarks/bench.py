@@ -25,8 +25,9 @@ docs/numerics.md, "Why rtol 1e-5"; never loosened here for speed):
   not the solver's: see docs/numerics.md).
 * ``sweep_1000_T20_wall_s`` - the whole ``quadguard sweep --n 1000`` command over the
   paper's full 20-s horizon in a fresh process, with its violation rates, in the sweep's
-  automatic chunks with a step budget of 3,000 per run (``T20_OPTIONS``), one chunk per core at once
-  (the sweep's default ``--workers``).
+  automatic chunks with a step budget of 3,000 per run (``T20_OPTIONS``), in the sweep's default
+  schedule (lanes in fixed streams since the twenty-eighth session) and ``--workers`` (one thread
+  per core).
 * ``peak_rss_mb`` - the largest resident set of this process and its children.
 
 Prints a table and writes the same numbers, the machine description and notes to
@@ -306,7 +307,8 @@ def bench_sweep_cli(
         "wall_s": child["wall_s"],
         "peak_rss_mb": child["peak_rss_mb"],
         "chunk_size": manifest["chunk_size"],
-        "workers": len(os.sched_getaffinity(0)),  # quadguard sweep's default: one chunk per core at once
+        "workers": len(os.sched_getaffinity(0)),  # quadguard sweep's default: one thread per core
+        "schedule": manifest.get("schedule"),  # lanes or lockstep (manifest.json)
         "timing": report.get("timing"),
         "rates": {k: v["rate"] for k, v in report["rates"].items()},
         "status_counts": report["status_counts"],

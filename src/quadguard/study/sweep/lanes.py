@@ -19,9 +19,11 @@ The runs that have ended are reduced to their metrics
 (:func:`quadguard.study.sweep.batch.reduce_solution`) in batches of ``lanes`` by a
 second program.
 
-Opt-in (``quadguard sweep --lanes``), not the default: a run's last bits depend on the
-runs beside it (:func:`run_lanes`), so the table depends on ``--workers`` (the same
-command gives the same table).
+The default schedule of an adaptive-step sweep in one process (``quadguard sweep``;
+``--lockstep`` turns it off). A run's last bits depend on the runs beside it
+(:func:`run_lanes`), so the runner deals the chunks to fixed streams, each one queue of
+:func:`run_lanes` (:func:`quadguard.study.sweep.runner._lane_compute`): the neighbours, and
+the table, are then the same whatever ``--workers``.
 """
 
 from __future__ import annotations
