@@ -596,14 +596,19 @@ def _measured_at_saves(seen_saved, seen_final) -> tuple:
 
 
 def outputs(
-    scenario: Scenario, controller: AbstractController, t: Scalar, y: ClosedLoopState, measured: tuple | None = None
+    scenario: Scenario, controller: AbstractController, t: Scalar, y: ClosedLoopState, measured: tuple | None = None,
+    diagnostics: bool = True,
 ) -> dict:
     """Every signal of Figs 4-10 at one (t, y): the controller's outputs, the
     geometry and the margins. ``measured = (plant, p_a)``: what the controller saw
     (sampled-data control with sensing); its outputs are then computed from that, the
-    geometry and margins from the true state."""
+    geometry and margins from the true state. ``diagnostics``: the law as
+    :meth:`~quadguard.control.base.AbstractController.with_diagnostics` gives it, which
+    computes its diagnostic signals with its terms (``False``: for a caller that reads none
+    of them, such as a sweep's metrics)."""
     seen_plant, seen_p_a = (y.plant, y.p_a) if measured is None else measured
-    out = law(controller, t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
+    ctrl = controller.with_diagnostics() if diagnostics else controller
+    out = law(ctrl, t, seen_plant, seen_p_a, y.controller, scenario.knowledge)
     geo = geometry(scenario.mission, out.s, y.plant.p, y.p_a)
     marg = margins(geo, scenario.mission.eps)
     rotors = scenario.plant.rotors

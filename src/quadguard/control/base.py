@@ -67,6 +67,13 @@ class AbstractController(eqx.Module):
     ) -> ControlOutput:
         """The control law at time t; ``p_a`` holds the measured attacker positions, one row each."""
 
+    def with_diagnostics(self) -> AbstractController:
+        """This controller where its diagnostic signals are read (:func:`quadguard.simulate.outputs`):
+        the same law, which may then compute those signals along with its terms instead of on
+        their own. The integration uses the controller itself, whose program leaves them out.
+        The controller itself by default."""
+        return self
+
     def initial_barrier_margins(self, scenario: Scenario) -> Float[Array, " N"] | None:
         """The margins of this controller's own barriers at t = 0, one per attacker, all
         positive where it may start (beyond the scenario's constraints, which

@@ -243,6 +243,9 @@ class CompositeBarrier(AbstractController):
     position_filter: PositionFilter | None = PositionFilter()
     attacker_filter: AttackerPositionFilter | None = AttackerPositionFilter()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
+    #: the whole H_p pushed forward with the law's other tangents, for the diagnostic
+    #: signal H_p_norm (:meth:`with_diagnostics`); off, the law forms only H_p pdot
+    diagnostics: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         _check_one_of("attacker_velocity", self.attacker_velocity, AttackerVelocity)
@@ -331,10 +334,14 @@ class CompositeBarrier(AbstractController):
 
     @property
     def variant(self) -> str:
+        me = dataclasses.replace(self, diagnostics=False)
         for name, ctrl in CompositeBarrier.variants().items():
-            if ctrl == self:
+            if ctrl == me:
                 return name
         return "custom"
+
+    def with_diagnostics(self) -> CompositeBarrier:
+        return dataclasses.replace(self, diagnostics=True)
 
     @property
     def predicts(self) -> bool:
@@ -639,22 +646,30 @@ class CompositeBarrier(AbstractController):
         # d alpha_v/dp the law needs only H_p pdot (and of d sigma/dp only sigma_p pdot):
         # one directional derivative along pdot = v, pushed forward with the others, two
         # tangents fewer than the whole Jacobian (a quarter of its cost; H_p itself is
-        # taken only for its diagnostic signal, which the integration does not compute)
+        # taken only for its diagnostic signal: with the other tangents where the outputs
+        # are written, with_diagnostics, and the integration does not compute it)
         rest = (W_hat, delta_hat, v_obs, v_pred, *gov_args)
 
         def push(ds, dp, dpa):
             return jax.jvp(lambda s_, p_, pa_: ref_fn(s_, p_, pa_, *rest), (s, p, p_a), (ds, dp, dpa), has_aux=True)
 
         n_att = p_a.shape[0]
-        k = 3 * n_att  # tangents: s, each coordinate of each attacker's position, then (0, v, 0)
-        basis_s = jnp.zeros(k + 2).at[0].set(1.0)
-        basis_p = jnp.zeros((k + 2, 3)).at[-1].set(v)
-        basis_pa = jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), jnp.zeros((1, k))]).reshape(k + 2, n_att, 3)
+        # tangents: s, each coordinate of each attacker's position, (0, v, 0), and with
+        # diagnostics each coordinate of p (the whole H_p, for H_p_norm)
+        k = 3 * n_att
+        n_p = 3 if self.diagnostics else 0
+        basis_s = jnp.zeros(k + 2 + n_p).at[0].set(1.0)
+        basis_p = jnp.concatenate([jnp.zeros((k + 1, 3)), v[None], jnp.eye(3)[:n_p]])
+        basis_pa = jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k), jnp.zeros((1 + n_p, k))]).reshape(-1, n_att, 3)
         (alpha_v, sigma), (d_alpha, d_sigma), sf = jax.vmap(push, out_axes=(None, 0, None))(basis_s, basis_p, basis_pa)
         h_s, sig_s = d_alpha[0], d_sigma[0]
-        H_a = -d_alpha[1:-1].T.reshape(3, n_att, 3)  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
-        sig_pa = d_sigma[1:-1].reshape(n_att, 3)
-        Hp_v, sigp_v = d_alpha[-1], d_sigma[-1]  # H_p v, sigma_p v
+        H_a = -d_alpha[1 : k + 1].T.reshape(3, n_att, 3)  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
+        sig_pa = d_sigma[1 : k + 1].reshape(n_att, 3)
+        Hp_v, sigp_v = d_alpha[k + 1], d_sigma[k + 1]  # H_p v, sigma_p v
+        if self.diagnostics:
+            H_p = d_alpha[k + 2 :].T
+        else:  # on its own: the integration's program, which does not read it, leaves it out
+            H_p = jax.jacfwd(lambda p_: ref_fn(s, p_, p_a, *rest)[0][0])(p)
 
         E_a = p - p_a
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
@@ -758,7 +773,7 @@ class CompositeBarrier(AbstractController):
             "g_s": sf.g_s,
             "G_1_norm": jnp.linalg.norm(sf.G_1, axis=-1),
             "G_2_norm": jnp.linalg.norm(sf.G_2),
-            "H_p_norm": jnp.linalg.norm(jax.jacfwd(lambda p_: ref_fn(s, p_, p_a, *rest)[0][0])(p)),
+            "H_p_norm": jnp.linalg.norm(H_p),
             "alpha_v_norm": jnp.linalg.norm(alpha_v),
             "z_v_norm": jnp.linalg.norm(z_v),
             "z_s": z_s,

@@ -89,7 +89,7 @@ def _trapezoid(y, t):
 def point_metrics(scenario: Scenario, controller: AbstractController, t, y, measured=None) -> dict[str, jax.Array]:
     """The few per-instant numbers the summary needs (a subset of
     :func:`quadguard.simulate.outputs`), so a batch never holds every signal."""
-    S = outputs(scenario, controller, t, y, measured)
+    S = outputs(scenario, controller, t, y, measured, diagnostics=False)  # reads no diagnostic signal
     out = {
         **{f"margin_{k}": S[f"margin_{k}"] for k in MARGIN_NAMES},
         "d_a": jnp.min(S["d_a"]),  # the nearest attacker's
