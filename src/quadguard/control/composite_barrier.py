@@ -244,7 +244,8 @@ class CompositeBarrier(AbstractController):
     attacker_filter: AttackerPositionFilter | None = AttackerPositionFilter()
     attitude: AttitudeLoop = AttitudeLoop(integral_damping=0.5)
     #: the whole H_p pushed forward with the law's other tangents, for the diagnostic
-    #: signal H_p_norm (:meth:`with_diagnostics`); off, the law forms only H_p pdot
+    #: signal H_p_norm (:meth:`with_diagnostics`, as :func:`quadguard.simulate.outputs`
+    #: calls the law); off, the law forms only H_p pdot and its signals leave H_p_norm out
     diagnostics: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
@@ -646,8 +647,8 @@ class CompositeBarrier(AbstractController):
         # d alpha_v/dp the law needs only H_p pdot (and of d sigma/dp only sigma_p pdot):
         # one directional derivative along pdot = v, pushed forward with the others, two
         # tangents fewer than the whole Jacobian (a quarter of its cost; H_p itself is
-        # taken only for its diagnostic signal: with the other tangents where the outputs
-        # are written, with_diagnostics, and the integration does not compute it)
+        # taken only for its diagnostic signal, with the other tangents where the outputs
+        # are written: with_diagnostics; the integration never traces it)
         rest = (W_hat, delta_hat, v_obs, v_pred, *gov_args)
 
         def push(ds, dp, dpa):
@@ -666,10 +667,8 @@ class CompositeBarrier(AbstractController):
         H_a = -d_alpha[1 : k + 1].T.reshape(3, n_att, 3)  # (3, N, 3): H_a[:, i] = -d alpha_v/d p_a,i
         sig_pa = d_sigma[1 : k + 1].reshape(n_att, 3)
         Hp_v, sigp_v = d_alpha[k + 1], d_sigma[k + 1]  # H_p v, sigma_p v
-        if self.diagnostics:
-            H_p = d_alpha[k + 2 :].T
-        else:  # on its own: the integration's program, which does not read it, leaves it out
-            H_p = jax.jacfwd(lambda p_: ref_fn(s, p_, p_a, *rest)[0][0])(p)
+        # H_p itself: only where the diagnostics are read (with_diagnostics)
+        diagnostic = {"H_p_norm": jnp.linalg.norm(d_alpha[k + 2 :].T)} if self.diagnostics else {}
 
         E_a = p - p_a
         va_hat = self.attacker_velocity_estimate(knowledge, p, p_a, W_hat, v_obs)
@@ -773,7 +772,7 @@ class CompositeBarrier(AbstractController):
             "g_s": sf.g_s,
             "G_1_norm": jnp.linalg.norm(sf.G_1, axis=-1),
             "G_2_norm": jnp.linalg.norm(sf.G_2),
-            "H_p_norm": jnp.linalg.norm(H_p),
+            **diagnostic,
             "alpha_v_norm": jnp.linalg.norm(alpha_v),
             "z_v_norm": jnp.linalg.norm(z_v),
             "z_s": z_s,

@@ -496,9 +496,10 @@ def _local_compute(payload: str, chunks: list[int], chunk_size: int, workers: in
     that many programs at once; XLA releases the GIL while a program runs. The
     program is compiled once, before the threads start, and shared by them.
 
-    With ``lanes``, an adaptive-step sweep's runs go through lanes instead (:func:`_lane_compute`).
+    With ``lanes`` (a sweep :func:`run_sweep` schedules in lanes, which :func:`lane_steps`
+    allows), the runs go through lanes instead (:func:`_lane_compute`).
     """
-    if lanes and lane_steps(_prepared_from_payload(payload)) is not None:
+    if lanes:
         yield from _lane_compute(payload, chunks, chunk_size, workers)
         return
     if workers <= 1 or len(chunks) <= 1:
@@ -617,12 +618,11 @@ def _lane_compute(payload: str, chunks: list[int], chunk_size: int, workers: int
     n_chunks = -(-prep.config.n // chunk_size)
     wanted = set(chunks)
     S = lane_streams(n_chunks)
+    mine = sorted({c % S for c in chunks})  # the streams that hold a chunk to compute
     streams: queue.SimpleQueue = queue.SimpleQueue()
-    n_streams = 0
-    for k in sorted({c % S for c in chunks}):
+    for k in mine:
         streams.put(k)
-        n_streams += 1
-    n_threads = max(1, min(workers, n_streams))
+    n_threads = max(1, min(workers, len(mine)))
 
     def runs_of(k: int):
         # the stream's runs in their order: its sequence of segments and refills is then
@@ -752,7 +752,7 @@ def run_sweep(
             are computed in lockstep either way. A resumed store keeps the schedule it
             was started with (``manifest.json``'s ``schedule``); asking for the other
             one is refused.
-    figures: write the figures (the worst runs' from the series their chunks kept;
+        figures: write the figures (the worst runs' from the series their chunks kept;
             a store without them simulates those runs again).
         quiet: no progress bar.
         max_chunks: stop after computing this many chunks (for tests and for
