@@ -128,3 +128,21 @@ def test_hover_is_an_equilibrium():
     d = dyn.plant_vector_field(state, jnp.asarray(4.0 * 9.81), jnp.zeros(3), 4.0, 9.81, J, jnp.zeros(3), jnp.zeros(3))
     for leaf in jax.tree_util.tree_leaves(d):
         np.testing.assert_allclose(leaf, 0.0, atol=1e-14)
+
+
+def test_the_closed_form_largest_eigenvalue_is_lapacks():
+    """The attitude loop's |Psi|_2 (Xi of (63)) from the trigonometric solution of the
+    characteristic cubic: LAPACK's largest eigenvalue to round-off, for Psi^T Psi at
+    random attitudes, random symmetric matrices, and the repeated-eigenvalue cases."""
+    from quadguard.control.attitude import _spectral_norm, largest_eigenvalue
+
+    cases = [dyn.euler_rate_matrix_inverse(T).T @ dyn.euler_rate_matrix_inverse(T) for T in random_attitudes(16)]
+    for _ in range(16):
+        A = rng.normal(size=(3, 3))
+        cases.append(jnp.asarray(A + A.T))
+    cases += [jnp.eye(3), 2.5 * jnp.eye(3), jnp.diag(jnp.array([1.0, 1.0, 3.0])), jnp.diag(jnp.array([3.0, 1.0, 1.0]))]
+    for S in cases:
+        ref = np.max(np.linalg.eigvalsh(np.asarray(S)))
+        assert float(largest_eigenvalue(S)) == pytest.approx(ref, rel=1e-13, abs=1e-14)
+    Psi = dyn.euler_rate_matrix_inverse(jnp.array([0.4, -0.7, 2.0]))
+    assert float(_spectral_norm(Psi)) == pytest.approx(np.linalg.norm(np.asarray(Psi), 2), rel=1e-13)

@@ -107,7 +107,30 @@ class AttitudeSignals(NamedTuple):
 
 
 def _spectral_norm(A: Float[Array, "3 3"]) -> Scalar:
-    return jnp.sqrt(jnp.max(jnp.linalg.eigvalsh(A.T @ A)))
+    """|A|_2, the square root of A^T A's largest eigenvalue (:func:`largest_eigenvalue`)."""
+    return jnp.sqrt(largest_eigenvalue(A.T @ A))
+
+
+def largest_eigenvalue(S: Float[Array, "3 3"]) -> Scalar:
+    """The largest eigenvalue of a symmetric 3 x 3 matrix, in closed form (Smith 1961:
+    the characteristic cubic of ``B = (S - q I) / p``, ``q = tr S / 3``, solved by the
+    trigonometric formula). Equal to ``max(eigvalsh(S))`` to round-off, also where the
+    eigenvalues coincide (``S = q I``). The attitude loop evaluates it at every stage of
+    every step (Xi of (63)); LAPACK's ``syevd`` for one 3 x 3 matrix cost a few per cent
+    of the whole right-hand side."""
+    q = jnp.trace(S) / 3.0
+    D = S - q * jnp.eye(3)
+    p2 = (jnp.sum(jnp.diag(D) ** 2) + 2.0 * (S[0, 1] ** 2 + S[0, 2] ** 2 + S[1, 2] ** 2)) / 6.0
+    distinct = p2 > 0.0
+    p = jnp.sqrt(jnp.where(distinct, p2, 1.0))
+    B = D / p
+    det_B = (
+        B[0, 0] * (B[1, 1] * B[2, 2] - B[1, 2] * B[2, 1])
+        - B[0, 1] * (B[1, 0] * B[2, 2] - B[1, 2] * B[2, 0])
+        + B[0, 2] * (B[1, 0] * B[2, 1] - B[1, 1] * B[2, 0])
+    )
+    phi = jnp.arccos(jnp.clip(0.5 * det_B, -1.0, 1.0)) / 3.0
+    return jnp.where(distinct, q + 2.0 * p * jnp.cos(phi), q)
 
 
 class AttitudeLoop(eqx.Module):
