@@ -580,3 +580,26 @@ def test_scenario_file_sweep_table_adds_specs(tmp_path):
     prep = prepare(config)
     assert [s.text for s in prep.specs] == ["attacker.p_a0[0]=uniform(0, 2)", "plant.J*=uniform(0.5, 1.5)"]
     assert prep.identity["scenario_file_sha256"] is not None
+
+
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["sweep", "--out", "x", "--lanes", "--lockstep"], "--lockstep"),
+        (["sweep", "--n", "3"], "--out"),
+        (["sweep", "--out", "x", "--bogus"], "--bogus"),
+        (["run", "--variant", "nope"], "nope"),
+        ([], "command"),
+    ],
+)
+def test_a_bad_command_line_is_refused_on_one_line(argv, names, tmp_path, capsys, monkeypatch):
+    """argparse's own errors (a conflict, a missing or unknown option, a bad choice) come
+    on one line, with exit 2, like the project's, not after argparse's usage block."""
+    from quadguard.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and names in err and "--help" in err
+    assert not (tmp_path / "x").exists()
+    assert main(["sweep", "--help"]) == 0 and "--lockstep" in capsys.readouterr().out

@@ -54,8 +54,18 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's one-line errors: a bad option, a missing argument or a
+    bad choice prints ``PROG: error: MESSAGE`` and where to look, on one line, and exits
+    with 2, without argparse's usage block (every subcommand's parser is of this class:
+    ``add_subparsers`` makes them of its parser's)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} ('{self.prog} --help' lists the options)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="quadguard",
         description="Attacker-resilient constrained path following of a quadrotor (Jin & Hu).",
     )
@@ -99,7 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     from quadguard.errors import QuadguardError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0), or a bad command line, already reported on one line (2)
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(args.func(args) or 0)
     except QuadguardError as exc:
