@@ -589,6 +589,7 @@ def test_scenario_file_sweep_table_adds_specs(tmp_path):
         (["sweep", "--n", "3"], "--out"),
         (["sweep", "--out", "x", "--bogus"], "--bogus"),
         (["run", "--variant", "nope"], "nope"),
+        (["compare", "--bogus"], "quadguard compare --help"),
         ([], "command"),
     ],
 )

@@ -63,6 +63,14 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} ('{self.prog} --help' lists the options)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        # an unknown option is reported by the subcommand it was given to, which lists its options
+        ns, extra = self.parse_known_args(args, namespace)
+        if extra:
+            choices = self._subparsers._group_actions[0].choices if self._subparsers is not None else {}
+            choices.get(getattr(ns, "command", None), self).error(f"unrecognized arguments: {' '.join(extra)}")
+        return ns
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
