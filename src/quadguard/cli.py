@@ -60,15 +60,21 @@ class _Parser(argparse.ArgumentParser):
     with 2, without argparse's usage block (every subcommand's parser is of this class:
     ``add_subparsers`` makes them of its parser's)."""
 
+    _commands = None  # the subcommands' action, where this parser has subcommands
+
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} ('{self.prog} --help' lists the options)\n")
+
+    def add_subparsers(self, **kwargs):
+        self._commands = super().add_subparsers(**kwargs)
+        return self._commands
 
     def parse_args(self, args=None, namespace=None):
         # an unknown option is reported by the subcommand it was given to, which lists its options
         ns, extra = self.parse_known_args(args, namespace)
         if extra:
-            choices = self._subparsers._group_actions[0].choices if self._subparsers is not None else {}
-            choices.get(getattr(ns, "command", None), self).error(f"unrecognized arguments: {' '.join(extra)}")
+            chosen = self._commands and self._commands.choices.get(getattr(ns, self._commands.dest, None))
+            (chosen or self).error(f"unrecognized arguments: {' '.join(extra)}")
         return ns
 
 
